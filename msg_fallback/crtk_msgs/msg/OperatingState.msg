@@ -1,0 +1,4 @@
+Header header
+string state
+bool is_homed
+bool is_busy
