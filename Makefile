@@ -19,7 +19,7 @@ APT_PACKAGES := python3-rospy python3-rostest python3-roslaunch python3-rosmaste
   python3-pykdl python3-sensor-msgs python3-geometry-msgs python3-std-msgs ros-std-msgs \
   python3-visualization-msgs python3-rosbag python3-genpy catkin librostest-dev python3-venv \
   python3-catkin-pkg python3-rospkg ros-message-generation ros-message-runtime \
-  ros-sensor-msgs ros-geometry-msgs ros-visualization-msgs python3-rosgraph-msgs cmake g++
+  ros-sensor-msgs ros-geometry-msgs ros-visualization-msgs python3-rosgraph-msgs libstd-msgs-dev cmake g++
 
 # Everything that is the package, linked one by one into the workspace (not the checkout as a
 # whole: the workspace lives inside it, and rosrun would then find every script twice).

@@ -27,14 +27,15 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>crtk_msgs</exec_depend>
-  <exec_depend>python_orocos_kdl</exec_depend>
+  <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-pykdl</exec_depend>
   <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-numpy</exec_depend>
   <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-scipy</exec_depend>
   <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-yaml</exec_depend>
   <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-matplotlib</exec_depend>
-  <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-urdf-parser-py</exec_depend>
+  <exec_depend condition="$ROS_PYTHON_VERSION == 3">urdfdom_py</exec_depend>
   <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-filterpy-pip</exec_depend>
-  <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-torch-pip</exec_depend>
+  <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-pytorch-pip</exec_depend>
+  <exec_depend condition="$ROS_PYTHON_VERSION == 3">python3-tqdm</exec_depend>
 
   <test_depend>rostest</test_depend>
   <test_depend condition="$ROS_PYTHON_VERSION == 3">python3-pytest</test_depend>

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# `make test`: pytest for the pure core and the scripts, then every rostest. Exits non-zero
+# when anything fails; the last line counts all tests: `total: N passed, N failed`.
+set -u
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck disable=SC1091
+source "$ROOT/build/catkin_ws/devel/setup.bash"
+export ROS_HOSTNAME=localhost DVRK_RADIOGUIDE_REQUIRE_ROS=1
+unset ROS_IP
+cd "$ROOT"
+mkdir -p build/test_results
+start=$(date +%s)
+
+python3 -m pytest -q -p no:cacheprovider test --junitxml=build/test_results/pytest.xml ${PYTEST_ARGS:-} 2>&1 | tee build/test_results/pytest.log
+py_status=${PIPESTATUS[0]}
+py_passed=$(tail -3 build/test_results/pytest.log | grep -Eo '[0-9]+ passed' | awk '{s+=$1} END {print s+0}')
+py_failed=$(tail -3 build/test_results/pytest.log | grep -Eo '[0-9]+ (failed|errors?)' | awk '{s+=$1} END {print s+0}')
+if [ "$py_status" != 0 ] && [ "${py_failed:-0}" = 0 ]; then py_failed=1; fi
+
+python3 test/run_rostests.py 2>&1 | tee build/test_results/rostest.log
+ros_status=${PIPESTATUS[0]}
+ros_line=$(tail -1 build/test_results/rostest.log)
+ros_passed=$(echo "$ros_line" | grep -Eo '[0-9]+ passed' | grep -Eo '[0-9]+' || echo 0)
+ros_failed=$(echo "$ros_line" | grep -Eo '[0-9]+ failed' | grep -Eo '[0-9]+' || echo 1)
+if [ "$ros_status" != 0 ] && [ "${ros_failed:-0}" = 0 ]; then ros_failed=1; fi
+
+echo "make test took $(( $(date +%s) - start )) s"
+echo "total: $(( ${py_passed:-0} + ${ros_passed:-0} )) passed, $(( ${py_failed:-0} + ${ros_failed:-0} )) failed"
+[ "$py_status" = 0 ] && [ "$ros_status" = 0 ]
