@@ -1,0 +1,137 @@
+"""What a probe reading adds to the expected rate: three noise models, seeded, numpy or torch.
+
+- ``none``: the reading is the expected rate.
+- ``paper``: the paper's "simulated background noise": a small Gaussian with an absolute and a
+  relative part, clipped at 0. Its magnitude is our guess (the paper gives none); it is far
+  below counting statistics and is what the paper's 30-70 mm results need. Use it to reproduce
+  the paper, and say so.
+- ``poisson``: counting statistics, the realistic model: a dwell of ``dwell_s`` seconds collects
+  counts ~ Poisson(rate * dwell_s), and the reading is counts / dwell_s.
+
+``sample`` takes a seeded ``numpy.random.Generator`` for numpy input and a ``torch.Generator``
+(on the tensor's device) for torch input; nothing draws from global random state.
+"""
+import math
+
+import numpy as np
+
+from dvrk_radioguide.config import ConfigError, Field
+from dvrk_radioguide.probe_model import DEFAULT_CONFIG, is_torch, load_probe_config
+
+KINDS = ("none", "paper", "poisson")
+
+NOISE_SCHEMA = {
+    "kind": Field(str, "paper", "noise model: none, paper (simulated background noise) or poisson", choices=KINDS),
+    "dwell_s": Field(float, 0.1, "counting time per reading in s (poisson)", low=1e-6, high=3600.0),
+    "sigma_abs": Field(float, 0.05, "absolute Gaussian noise in cps (paper)", low=0.0),
+    "sigma_rel": Field(float, 0.02, "relative Gaussian noise, fraction of the rate (paper)", low=0.0, high=10.0),
+}
+
+
+class NoiseModelError(ValueError):
+    """A noise model or an input it cannot use."""
+
+
+class NoiseModel(object):
+    """A probe reading's noise; ``sample(rate, generator)`` returns ``(cps, counts)``."""
+
+    def __init__(self, kind, dwell_s=0.1, sigma_abs=0.05, sigma_rel=0.02):
+        if kind not in KINDS:
+            raise NoiseModelError("noise kind %r is not one of %s" % (kind, list(KINDS)))
+        for name, value, low_ok in (("dwell_s", dwell_s, False), ("sigma_abs", sigma_abs, True),
+                                    ("sigma_rel", sigma_rel, True)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or value < 0 or (value == 0 and not low_ok):
+                raise NoiseModelError("NoiseModel %s must be a finite number %s 0, got %r"
+                                      % (name, ">=" if low_ok else ">", value))
+        self.kind = kind
+        self.dwell_s = float(dwell_s)
+        self.sigma_abs = float(sigma_abs)
+        self.sigma_rel = float(sigma_rel)
+
+    def __repr__(self):
+        return "NoiseModel(%r, dwell_s=%g, sigma_abs=%g, sigma_rel=%g)" % (
+            self.kind, self.dwell_s, self.sigma_abs, self.sigma_rel)
+
+    def describe(self):
+        """One line for a figure caption or a log."""
+        if self.kind == "poisson":
+            return "Poisson counting statistics, dwell %g s" % self.dwell_s
+        if self.kind == "paper":
+            return "paper's simulated background noise (Gaussian %g cps + %g%% of rate, far below counting statistics)" % (
+                self.sigma_abs, 100.0 * self.sigma_rel)
+        return "no noise"
+
+    @classmethod
+    def from_config(cls, path=None):
+        """Read section ``noise`` of config/probe.yaml (or of ``path``)."""
+        section = load_probe_config(path)["noise"]
+        try:
+            return cls(**section)
+        except NoiseModelError as exc:
+            raise ConfigError("%s: noise: %s" % (path or DEFAULT_CONFIG, exc))
+
+    def variance(self, rate):
+        """Variance of one cps reading at this expected rate (before the paper model's clip)."""
+        if self.kind == "poisson":
+            return rate / self.dwell_s
+        if self.kind == "paper":
+            return self.sigma_abs ** 2 + (self.sigma_rel * rate) ** 2
+        return rate * 0.0
+
+    def sample(self, rate, generator=None, check=True):
+        """Draw one reading per element of ``rate``: returns ``(cps, counts)``, same type and shape.
+
+        ``counts`` holds the (integer-valued, float) counts for ``poisson`` and zeros otherwise.
+        ``check`` rejects negative or non-finite rates (a sync on CUDA).
+        """
+        if is_torch(rate):
+            return self._sample_torch(rate, generator, check)
+        scalar = np.ndim(rate) == 0 and not isinstance(rate, np.ndarray)
+        rate_a = np.asarray(rate)
+        if rate_a.dtype.kind != "f":
+            rate_a = rate_a.astype(np.float64)
+        if check:
+            _check_rates(bool(np.all(np.isfinite(rate_a))), bool(np.any(rate_a < 0)))
+        if self.kind != "none" and not isinstance(generator, np.random.Generator):
+            raise TypeError("numpy rates need a seeded numpy.random.Generator, got %r" % type(generator).__name__)
+        counts = np.zeros_like(rate_a)
+        if self.kind == "none":
+            cps = rate_a.copy()
+        elif self.kind == "paper":
+            sigma = np.sqrt(self.variance(rate_a))
+            cps = np.maximum(rate_a + sigma * generator.standard_normal(rate_a.shape), 0.0).astype(rate_a.dtype)
+        else:
+            counts = generator.poisson(rate_a * self.dwell_s).astype(rate_a.dtype)
+            cps = counts / rate_a.dtype.type(self.dwell_s)
+        if scalar:
+            return float(cps), float(counts)
+        return cps, counts
+
+    def _sample_torch(self, rate, generator, check):
+        import torch
+
+        if not rate.is_floating_point():
+            rate = rate.to(torch.get_default_dtype())
+        if check:
+            _check_rates(bool(torch.isfinite(rate).all()), bool((rate < 0).any()))
+        if self.kind != "none" and not isinstance(generator, torch.Generator):
+            raise TypeError("torch rates need a seeded torch.Generator, got %r" % type(generator).__name__)
+        counts = torch.zeros_like(rate)
+        if self.kind == "none":
+            return rate.clone(), counts
+        if generator.device.type != rate.device.type:
+            raise TypeError("the torch.Generator is on %s but the rates are on %s" % (generator.device, rate.device))
+        if self.kind == "paper":
+            sigma = torch.sqrt(self.variance(rate))
+            noise = torch.randn(rate.shape, generator=generator, dtype=rate.dtype, device=rate.device)
+            return torch.clamp(rate + sigma * noise, min=0.0), counts
+        counts = torch.poisson(rate * self.dwell_s, generator=generator)
+        return counts / self.dwell_s, counts
+
+
+def _check_rates(finite, negative):
+    if not finite:
+        raise NoiseModelError("noise sample: rates must be finite")
+    if negative:
+        raise NoiseModelError("noise sample: rates must be >= 0 cps")

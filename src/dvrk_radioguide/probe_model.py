@@ -1,0 +1,351 @@
+"""The gamma probe's response: the Corrected Solid Angle Model, eqs. (1)-(2) of the paper.
+
+    a = s * C1 * 1/2 * (1 - 1/sqrt(r^2/d^2 + 1)) * f(alpha) + b * C2
+    f(alpha) = 1                       if alpha <= atan(2r/l)
+             = 2r / (l * tan(alpha))   otherwise
+
+with d the probe-source distance and r, l the detector's effective radius and interaction length,
+all in millimetres (the paper's units; positions enter in metres and are converted here).
+``s`` (activity scale) and ``b`` (background scale) are ours: they change the source strength and
+the background without refitting C1 and C2.
+
+One implementation serves numpy arrays, Python numbers and torch tensors (any batch shape,
+float32/float64, CPU or CUDA): ``array_ops`` picks a tiny backend from the input type, and every
+formula below is written once against it.
+
+Edge cases, all continuous limits of the equations:
+- the geometric term is evaluated as r^2 / (q (q + d)) with q = sqrt(r^2 + d^2), which equals
+  1 - d/sqrt(r^2 + d^2) but neither divides by d nor cancels at large d: d = 0 gives 1/2, the
+  contact value; the result is never negative;
+- alpha >= 90 deg (the source at or behind the detector face) gives f = 0, background only
+  (2r/(l tan alpha) tends to 0 at 90 deg, so f is continuous there);
+- alpha is unsigned: a negative angle is taken as its magnitude;
+- ``detection_geometry`` returns alpha = 0 when the source sits on the tip (d = 0).
+"""
+import dataclasses
+import math
+import os
+import sys
+
+import numpy as np
+
+from dvrk_radioguide.config import ConfigError, load_config, package_file
+
+#: config/probe.yaml: the probe model, the counting noise and the CPS Kalman filter.
+DEFAULT_CONFIG = package_file("config", "probe.yaml")
+
+HALF_PI = math.pi / 2.0
+
+
+class ProbeModelError(ValueError):
+    """Probe model parameters or inputs that the model cannot use."""
+
+
+# --------------------------------------------------------------------------------------------
+# Backend shim
+
+
+class _NumpyOps(object):
+    """The handful of array operations the probe code needs, on numpy."""
+
+    name = "numpy"
+    sqrt = staticmethod(np.sqrt)
+    sin = staticmethod(np.sin)
+    cos = staticmethod(np.cos)
+    abs = staticmethod(np.abs)
+    atan2 = staticmethod(np.arctan2)
+    where = staticmethod(np.where)
+    minimum = staticmethod(np.minimum)
+    maximum = staticmethod(np.maximum)
+
+    @staticmethod
+    def asarray(x, like=None):
+        x = np.asarray(x)
+        if x.dtype.kind != "f":
+            target = np.asarray(like).dtype if like is not None else np.float64
+            x = x.astype(target if target.kind == "f" else np.float64)
+        return x
+
+    @staticmethod
+    def clip(x, low, high):
+        return np.clip(x, low, high)
+
+    @staticmethod
+    def sum(x, axis):
+        return np.sum(x, axis=axis)
+
+    @staticmethod
+    def cross(a, b):
+        return np.cross(a, b)
+
+    @staticmethod
+    def zeros_like(x):
+        return np.zeros_like(x)
+
+    @staticmethod
+    def all_finite(x):
+        return bool(np.all(np.isfinite(x)))
+
+    @staticmethod
+    def any_true(x):
+        return bool(np.any(x))
+
+
+class _TorchOps(object):
+    """The same operations on torch tensors (dtype and device follow the first tensor input)."""
+
+    name = "torch"
+
+    def __init__(self, torch, like):
+        self.torch = torch
+        self.dtype = like.dtype if like.is_floating_point() else torch.get_default_dtype()
+        self.device = like.device
+
+    def asarray(self, x, like=None):
+        return self.torch.as_tensor(x, dtype=self.dtype, device=self.device)
+
+    def sqrt(self, x):
+        return self.torch.sqrt(x)
+
+    def sin(self, x):
+        return self.torch.sin(x)
+
+    def cos(self, x):
+        return self.torch.cos(x)
+
+    def abs(self, x):
+        return self.torch.abs(x)
+
+    def atan2(self, y, x):
+        return self.torch.atan2(y, x)
+
+    def where(self, cond, a, b):
+        return self.torch.where(cond, self.asarray(a), self.asarray(b))
+
+    def minimum(self, a, b):
+        return self.torch.minimum(self.asarray(a), self.asarray(b))
+
+    def maximum(self, a, b):
+        return self.torch.maximum(self.asarray(a), self.asarray(b))
+
+    def clip(self, x, low, high):
+        return self.torch.clamp(x, low, high)
+
+    def sum(self, x, axis):
+        return self.torch.sum(x, dim=axis)
+
+    def cross(self, a, b):
+        a, b = self.torch.broadcast_tensors(a, b)
+        return self.torch.linalg.cross(a, b, dim=-1)
+
+    def zeros_like(self, x):
+        return self.torch.zeros_like(x)
+
+    def all_finite(self, x):
+        return bool(self.torch.isfinite(x).all())
+
+    def any_true(self, x):
+        return bool(self.torch.as_tensor(x).any())
+
+
+_NUMPY_OPS = _NumpyOps()
+
+
+def is_torch(x):
+    """True for a torch tensor (without importing torch when nobody else has)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
+def array_ops(*xs):
+    """The backend for these inputs: torch if any is a tensor (on its dtype/device), else numpy."""
+    for x in xs:
+        if is_torch(x):
+            return _TorchOps(sys.modules["torch"], x)
+    return _NUMPY_OPS
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+
+
+@dataclasses.dataclass(frozen=True)
+class ProbeParams(object):
+    """Parameters of the Corrected Solid Angle Model (lengths in mm, rates in cps).
+
+    l_mm, c1, c2: the paper's fit to its Co-57 calibration (26.5 mm, 173.78, 0.29).
+    r_mm: the detector's effective radius, which the paper does not give; 5 mm is our choice
+    (a crystal of about 10 mm diameter, the most a drop-in probe passing a 12 mm trocar holds;
+    see config/probe.yaml and docs/probe_model.md).
+    activity_scale, background_scale: multiply the source and the background term.
+    """
+
+    l_mm: float = 26.5
+    c1: float = 173.78
+    c2: float = 0.29
+    r_mm: float = 5.0
+    activity_scale: float = 1.0
+    background_scale: float = 1.0
+
+    def __post_init__(self):
+        for name in ("l_mm", "c1", "r_mm"):
+            _check_param(name, getattr(self, name), positive=True)
+        for name in ("c2", "activity_scale", "background_scale"):
+            _check_param(name, getattr(self, name), positive=False)
+
+    @property
+    def threshold_rad(self):
+        """Half-angle atan(2r/l) of the cone within which f = 1."""
+        return math.atan2(2.0 * self.r_mm, self.l_mm)
+
+    @property
+    def contact_cps(self):
+        """Expected rate with the source on the tip, on axis (d = 0)."""
+        return self.activity_scale * self.c1 * 0.5 + self.background_scale * self.c2
+
+    @property
+    def background_cps(self):
+        return self.background_scale * self.c2
+
+    def replace(self, **kw):
+        """A copy with some fields changed (validated like a new one)."""
+        unknown = sorted(set(kw) - set(f.name for f in dataclasses.fields(self)))
+        if unknown:
+            raise ProbeModelError("ProbeParams has no field(s) %s" % unknown)
+        return dataclasses.replace(self, **kw)
+
+    def as_dict(self):
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_config(cls, path=None):
+        """Read section ``probe_model`` of config/probe.yaml (or of ``path``)."""
+        section = load_probe_config(path)["probe_model"]
+        try:
+            return cls(**section)
+        except ProbeModelError as exc:
+            raise ConfigError("%s: probe_model: %s" % (path or DEFAULT_CONFIG, exc))
+
+
+def _check_param(name, value, positive):
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ProbeModelError("ProbeParams.%s must be a number, got %r" % (name, value))
+    value = float(value)
+    if not math.isfinite(value):
+        raise ProbeModelError("ProbeParams.%s must be finite, got %r" % (name, value))
+    if positive and value <= 0.0:
+        raise ProbeModelError("ProbeParams.%s must be > 0, got %r" % (name, value))
+    if not positive and value < 0.0:
+        raise ProbeModelError("ProbeParams.%s must be >= 0, got %r" % (name, value))
+
+
+def _schema():
+    from dvrk_radioguide.config import Field
+
+    return {
+        "l_mm": Field(float, 26.5, "detector interaction length l in mm (paper's fit)", low=0.01, high=1000.0),
+        "c1": Field(float, 173.78, "scale C1 of the geometric term in cps (paper's fit)", low=1e-9),
+        "c2": Field(float, 0.29, "background C2 in cps (paper's fit)", low=0.0),
+        "r_mm": Field(float, 5.0, "effective detector radius r in mm (our choice)", low=0.01, high=100.0),
+        "activity_scale": Field(float, 1.0, "multiplies the source term (activity relative to the calibration source)", low=0.0),
+        "background_scale": Field(float, 1.0, "multiplies the background term", low=0.0),
+    }
+
+
+PROBE_MODEL_SCHEMA = _schema()
+
+
+def probe_config_schemas():
+    """Every section config/probe.yaml may hold, name -> schema."""
+    from dvrk_radioguide.counting_noise import NOISE_SCHEMA
+    from dvrk_radioguide.cps_filter import KALMAN_SCHEMA
+
+    return {"probe_model": PROBE_MODEL_SCHEMA, "noise": NOISE_SCHEMA, "kalman": KALMAN_SCHEMA}
+
+
+def load_probe_config(path=None):
+    """Load and validate config/probe.yaml (or ``path``); returns section name -> values."""
+    path = DEFAULT_CONFIG if path is None else os.fspath(path)
+    return load_config(path, probe_config_schemas())
+
+
+# --------------------------------------------------------------------------------------------
+# The model
+
+
+def angle_factor(alpha_rad, params, ops=None):
+    """f(alpha), eq. (2): 1 inside the cone atan(2r/l), 2r/(l tan alpha) outside, 0 from 90 deg."""
+    ops = ops or array_ops(alpha_rad)
+    alpha = ops.abs(ops.asarray(alpha_rad))
+    ratio = 2.0 * params.r_mm / params.l_mm
+    threshold = math.atan(ratio)
+    # Clamping keeps sin() away from 0 and cos() non-negative in the branch where() discards.
+    clamped = ops.clip(alpha, threshold, HALF_PI)
+    outside = ops.minimum(ratio * ops.cos(clamped) / ops.sin(clamped), 1.0)
+    f = ops.where(alpha <= threshold, 1.0, outside)
+    return ops.where(alpha >= HALF_PI, 0.0, f)
+
+
+def geometric_term(d_mm, params, ops=None):
+    """1/2 (1 - 1/sqrt(r^2/d^2 + 1)), the solid-angle fraction, stable for d = 0 and d >> r."""
+    ops = ops or array_ops(d_mm)
+    d = ops.abs(ops.asarray(d_mm))
+    r2 = params.r_mm * params.r_mm
+    q = ops.sqrt(r2 + d * d)
+    return 0.5 * r2 / (q * (q + d))
+
+
+def expected_cps_dist_angle(d_mm, alpha_rad, params=None, validate=True):
+    """Expected count rate (cps) at distance ``d_mm`` and detection angle ``alpha_rad``.
+
+    ``validate`` checks that the inputs are finite and d >= 0 (raising ProbeModelError); on CUDA
+    that check synchronises, so hot loops that already trust their inputs may turn it off.
+    """
+    params = ProbeParams() if params is None else params
+    ops = array_ops(d_mm, alpha_rad)
+    d = ops.asarray(d_mm)
+    alpha = ops.asarray(alpha_rad, like=d)
+    if validate:
+        if not ops.all_finite(d) or not ops.all_finite(alpha):
+            raise ProbeModelError("expected_cps: distance and angle must be finite")
+        if ops.any_true(d < 0):
+            raise ProbeModelError("expected_cps: distance must be >= 0 mm")
+    source = params.activity_scale * params.c1 * geometric_term(d, params, ops) * angle_factor(alpha, params, ops)
+    return source + params.background_scale * params.c2
+
+
+def detection_geometry(tip_m, axis, source_m, validate=True):
+    """Distance (mm) and detection angle (rad, in [0, pi]) of a source seen from the probe tip.
+
+    ``tip_m``, ``axis`` and ``source_m`` are (..., 3) and broadcast together; positions are in
+    metres, ``axis`` is the probe's viewing direction (normalised here). The angle is the one
+    between the axis and the tip-to-source vector, 0 when the source sits on the tip.
+    """
+    ops = array_ops(tip_m, axis, source_m)
+    tip = ops.asarray(tip_m)
+    source = ops.asarray(source_m, like=tip)
+    axis = ops.asarray(axis, like=tip)
+    if validate:
+        for name, value in (("tip_m", tip), ("axis", axis), ("source_m", source)):
+            if tuple(value.shape[-1:]) != (3,):
+                raise ProbeModelError("detection_geometry: %s must have shape (..., 3), got %s"
+                                      % (name, tuple(value.shape)))
+            if not ops.all_finite(value):
+                raise ProbeModelError("detection_geometry: %s must be finite" % name)
+    norm = ops.sqrt(ops.sum(axis * axis, -1))
+    if validate and ops.any_true(norm <= 0.0):
+        raise ProbeModelError("detection_geometry: the probe axis has zero length")
+    unit = axis / norm[..., None]
+    v_mm = (source - tip) * 1000.0
+    d_mm = ops.sqrt(ops.sum(v_mm * v_mm, -1))
+    along = ops.sum(v_mm * unit, -1)
+    perp = ops.cross(unit, v_mm)
+    across = ops.sqrt(ops.sum(perp * perp, -1))
+    alpha = ops.atan2(across, along)  # atan2(0, 0) = 0 in numpy and torch
+    return d_mm, alpha
+
+
+def expected_cps(tip_m, axis, source_m, params=None, validate=True):
+    """Expected count rate (cps) for a probe at ``tip_m`` looking along ``axis``."""
+    d_mm, alpha = detection_geometry(tip_m, axis, source_m, validate=validate)
+    return expected_cps_dist_angle(d_mm, alpha, params, validate=validate)

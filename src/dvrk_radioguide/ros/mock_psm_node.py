@@ -1,0 +1,286 @@
+"""ROS node of the mock dVRK 2.2 PSM (``rosrun dvrk_radioguide mock_psm.py _arm:=PSM1``).
+
+Speaks the topics of a real dVRK 2.2 arm under ``/<arm>/`` (see README, "The mock PSM"), with
+its operating states, warning texts, homing, ``servo_jp``/``move_jp`` behaviour and tracking
+faults. Kinematics from the package's URDF through KDL: ``measured_cp`` is the instrument's
+jaw-tip frame (``<arm>_base`` = base transform * chain), as on the real arm; the probe tip is
+never computed here.
+
+Parameters (private): ``arm`` (PSM1), ``rate`` (100 Hz), ``config`` (config/mock_psm.yaml),
+``initial_jp`` (6 values, default all 0: insertion retracted), ``base_xyz``/``base_rpy`` (the
+``<arm>_base`` to RCM transform, default identity), ``joint_names`` (``2.2`` or ``2.3``),
+``duplicate_state_messages`` (true: each operating_state change is sent twice, as the real
+console does), ``homing_busy_toggle`` (true: busy goes true/false/true as homing starts, as
+observed on the real console). Fault injection (all disabled by default, times in seconds after
+start on the node's clock): ``fault/stop_publishing_at``, ``fault/fault_at``,
+``fault/joint_noise_std`` (rad or m added to measured_js), ``fault/nan_at`` (one measured_js
+sample whose positions are NaN).
+"""
+import threading
+
+import numpy as np
+import rospy
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Empty, String
+
+from .. import config as cfg
+from .. import psm_model
+from ..joint_model import JOINT_MODEL_SCHEMA, ServoJointModel
+from ..kinematics import IKError, PsmKinematics, rotation_log
+from ..mock_psm import GOAL_REACHED, MockPsm
+from ..operating_state import ERROR, OPERATING_STATE, STATUS, WARNING
+from ..urdf_kdl import pose_matrix
+from .crtk import OperatingState, StringStamped
+
+
+def matrix_to_pose(m, pose):
+    """Fill a geometry_msgs/Pose from a 4x4 matrix."""
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in m[:3, 3])
+    r = m[:3, :3]
+    w = np.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2.0
+    x = np.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2.0
+    y = np.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2.0
+    z = np.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2.0
+    x = np.copysign(x, r[2, 1] - r[1, 2])
+    y = np.copysign(y, r[0, 2] - r[2, 0])
+    z = np.copysign(z, r[1, 0] - r[0, 1])
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = x, y, z, w
+    return pose
+
+
+class MockPsmNode(object):
+    def __init__(self):
+        self.arm = rospy.get_param("~arm", "PSM1").strip("/")
+        self.rate = float(rospy.get_param("~rate", psm_model.PUBLISH_RATE_HZ))
+        if not 1.0 <= self.rate <= 5000.0:
+            raise ValueError("~rate must be within 1..5000 Hz, got %r" % self.rate)
+        config_path = rospy.get_param("~config", cfg.package_file("config", "mock_psm.yaml"))
+        section = cfg.load_config(config_path, {"joint_model": JOINT_MODEL_SCHEMA})["joint_model"]
+        section = dict(section, dt=1.0 / self.rate)  # one model tick per published sample
+        names = str(rospy.get_param("~joint_names", "2.2"))
+        if names not in ("2.2", "2.3"):
+            raise ValueError("~joint_names must be 2.2 or 2.3, got %r" % names)
+        self.joint_names = list(psm_model.JOINT_NAMES if names == "2.2" else psm_model.JOINT_NAMES_23)
+        self.kinematics = PsmKinematics()
+        self.base = pose_matrix(np.asarray(rospy.get_param("~base_xyz", [0.0, 0.0, 0.0]), float),
+                                np.asarray(rospy.get_param("~base_rpy", [0.0, 0.0, 0.0]), float))
+        self.duplicate = bool(rospy.get_param("~duplicate_state_messages", True))
+        self.busy_toggle = bool(rospy.get_param("~homing_busy_toggle", True))
+        fault = rospy.get_param("~fault", {})
+        self.stop_publishing_at = float(fault.get("stop_publishing_at", -1.0))
+        self.fault_at = float(fault.get("fault_at", -1.0))
+        self.noise_std = float(fault.get("joint_noise_std", 0.0))
+        self.nan_at = float(fault.get("nan_at", -1.0))
+        self.rng = np.random.default_rng(int(rospy.get_param("~seed", 0)))
+
+        self.lock = threading.Lock()
+        self.start = rospy.get_rostime()
+        self.mock = MockPsm(self.arm, ServoJointModel.from_config(section),
+                            rospy.get_param("~initial_jp", [0.0] * 6), 0.0)
+        ns = "/%s/" % self.arm
+        self.pub = {
+            "measured_js": rospy.Publisher(ns + "measured_js", JointState, queue_size=10),
+            "setpoint_js": rospy.Publisher(ns + "setpoint_js", JointState, queue_size=10),
+            "jaw/measured_js": rospy.Publisher(ns + "jaw/measured_js", JointState, queue_size=10),
+            "jaw/setpoint_js": rospy.Publisher(ns + "jaw/setpoint_js", JointState, queue_size=10),
+            "measured_cp": rospy.Publisher(ns + "measured_cp", PoseStamped, queue_size=10),
+            "setpoint_cp": rospy.Publisher(ns + "setpoint_cp", PoseStamped, queue_size=10),
+            "local/measured_cp": rospy.Publisher(ns + "local/measured_cp", PoseStamped, queue_size=10),
+            "local/setpoint_cp": rospy.Publisher(ns + "local/setpoint_cp", PoseStamped, queue_size=10),
+            "measured_cv": rospy.Publisher(ns + "measured_cv", TwistStamped, queue_size=10),
+            OPERATING_STATE: rospy.Publisher(ns + "operating_state", OperatingState, queue_size=20, latch=True),
+            ERROR: rospy.Publisher(ns + "error", String, queue_size=20, latch=True),
+            WARNING: rospy.Publisher(ns + "warning", String, queue_size=20, latch=True),
+            STATUS: rospy.Publisher(ns + "status", String, queue_size=20, latch=True),
+            GOAL_REACHED: rospy.Publisher(ns + "goal_reached", Bool, queue_size=10, latch=True),
+        }
+        self._publish_events(self.mock.startup_events)
+        self.prev_pose = None
+        self.subs = [
+            rospy.Subscriber(ns + "state_command", StringStamped, self._on_command, queue_size=20),
+            rospy.Subscriber(ns + "servo_jp", JointState, self._on_joints("servo_jp"), queue_size=20),
+            rospy.Subscriber(ns + "move_jp", JointState, self._on_joints("move_jp"), queue_size=20),
+            rospy.Subscriber(ns + "servo_cp", PoseStamped, self._on_pose("servo_cp"), queue_size=20),
+            rospy.Subscriber(ns + "move_cp", PoseStamped, self._on_pose("move_cp"), queue_size=20),
+            rospy.Subscriber(ns + "jaw/servo_jp", JointState, self._on_jaw, queue_size=20),
+            rospy.Subscriber(ns + "jaw/move_jp", JointState, self._on_jaw, queue_size=20),
+            rospy.Subscriber(ns + "hold", Empty, self._on_hold, queue_size=5),
+            rospy.Subscriber(ns + "free", Empty, self._on_free, queue_size=5),
+        ]
+        self.servo_count = 0
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _now(self):
+        return (rospy.get_rostime() - self.start).to_sec()
+
+    def _publish_operating_state(self, state, is_homed, is_busy):
+        msg = OperatingState()
+        msg.header.stamp = rospy.get_rostime()
+        msg.state, msg.is_homed, msg.is_busy = state, is_homed, is_busy
+        for _ in range(2 if self.duplicate else 1):
+            self.pub[OPERATING_STATE].publish(msg)
+
+    def _publish_events(self, events):
+        for kind, payload, _ in events:
+            if kind == OPERATING_STATE:
+                self._publish_operating_state(payload.state, payload.is_homed, payload.is_busy)
+            elif kind == GOAL_REACHED:
+                self.pub[GOAL_REACHED].publish(Bool(bool(payload)))
+            else:
+                if kind == WARNING:
+                    rospy.logwarn(payload)
+                elif kind == ERROR:
+                    rospy.logerr(payload)
+                self.pub[kind].publish(String(payload))
+
+    def _joint_positions(self, msg):
+        """Positions in the dVRK order, or None when the message's names or length are wrong."""
+        if len(msg.position) != psm_model.N_JOINTS:
+            return None
+        if msg.name:
+            try:
+                order = psm_model.joint_order(msg.name)
+            except ValueError:
+                return None
+            return np.asarray(msg.position, dtype=float)[order]
+        return np.asarray(msg.position, dtype=float)
+
+    # -- callbacks ----------------------------------------------------------------------------
+    def _on_command(self, msg):
+        with self.lock:
+            now = self._now()
+            events = self.mock.command(msg.string, now)
+            homing_started = msg.string == "home" and self.mock.sm.is_homing
+            self._publish_events(events)
+            if homing_started and self.busy_toggle:
+                # The real console toggles is_busy true/false/true as homing starts: a client
+                # that waits for the first busy -> idle transition returns too early.
+                self._publish_operating_state(self.mock.sm.state, True, False)
+                self._publish_operating_state(self.mock.sm.state, True, True)
+
+    def _on_joints(self, kind):
+        def callback(msg):
+            q = self._joint_positions(msg)
+            if q is None:
+                return  # the dVRK ignores a servo_jp with the wrong number of joints
+            with self.lock:
+                now = self._now()
+                if kind == "servo_jp":
+                    self.servo_count += 1
+                    events = self.mock.servo_jp(q, now)
+                else:
+                    events = self.mock.move_jp(q, now)
+                self._publish_events(events)
+        return callback
+
+    def _on_pose(self, kind):
+        def callback(msg):
+            from .arm_client import pose_to_matrix
+
+            target_local = np.linalg.solve(self.base, pose_to_matrix(msg.pose))
+            with self.lock:
+                seed = self.mock.setpoint
+            try:
+                q = self.kinematics.ik_jaw(target_local, seed)
+            except IKError as exc:
+                with self.lock:
+                    self._publish_events([(WARNING, "%s: %s, inverse kinematics failed (%s)" % (self.arm, kind, exc),
+                                           self._now())])
+                return
+            with self.lock:
+                now = self._now()
+                events = self.mock.servo_jp(q, now) if kind == "servo_cp" else self.mock.move_jp(q, now)
+                self._publish_events(events)
+        return callback
+
+    def _on_jaw(self, msg):
+        with self.lock:
+            self._publish_events(self.mock.jaw_servo(msg.position, self._now()))
+
+    def _on_hold(self, _msg):
+        with self.lock:
+            self._publish_events(self.mock.hold(self._now()))
+
+    def _on_free(self, _msg):
+        with self.lock:
+            self._publish_events([(WARNING, '%s: command "free" is not supported for this arm' % self.arm,
+                                   self._now())])
+
+    # -- the loop -----------------------------------------------------------------------------
+    def _publish_state(self, now):
+        stamp = rospy.get_rostime()
+        q, v, sp = self.mock.position, self.mock.velocity, self.mock.setpoint
+        measured = q.copy()
+        if self.noise_std > 0:
+            measured = measured + self.rng.normal(0.0, self.noise_std, 6)
+        if self.nan_at >= 0 and now >= self.nan_at:
+            measured[:] = np.nan
+            self.nan_at = -1.0
+            rospy.logwarn("mock_psm: fault injection: one NaN measured_js sample")
+        for topic, pos, vel in (("measured_js", measured, v), ("setpoint_js", sp, None)):
+            msg = JointState()
+            msg.header.stamp = stamp
+            msg.name = self.joint_names
+            msg.position = pos.tolist()
+            if vel is not None:
+                msg.velocity = vel.tolist()
+                msg.effort = [0.0] * 6
+            self.pub[topic].publish(msg)
+        for topic in ("jaw/measured_js", "jaw/setpoint_js"):
+            msg = JointState()
+            msg.header.stamp = stamp
+            msg.name = [psm_model.JAW_JOINT_NAME]
+            msg.position = [self.mock.jaw]
+            self.pub[topic].publish(msg)
+        local_measured = self.kinematics.fk_jaw(q)
+        local_setpoint = self.kinematics.fk_jaw(sp)
+        for topic, local in (("measured_cp", local_measured), ("setpoint_cp", local_setpoint)):
+            for prefix, m, frame in (("", self.base @ local, "%s_base" % self.arm),
+                                     ("local/", local, "%s_RCM" % self.arm)):
+                msg = PoseStamped()
+                msg.header.stamp = stamp
+                msg.header.frame_id = frame
+                matrix_to_pose(m, msg.pose)
+                self.pub[prefix + topic].publish(msg)
+        pose = self.base @ local_measured
+        twist = TwistStamped()
+        twist.header.stamp = stamp
+        twist.header.frame_id = "%s_base" % self.arm
+        if self.prev_pose is not None:
+            dt = 1.0 / self.rate
+            lin = (pose[:3, 3] - self.prev_pose[:3, 3]) / dt
+            ang = self.prev_pose[:3, :3] @ rotation_log(self.prev_pose[:3, :3].T @ pose[:3, :3]) / dt
+            twist.twist.linear.x, twist.twist.linear.y, twist.twist.linear.z = lin.tolist()
+            twist.twist.angular.x, twist.twist.angular.y, twist.twist.angular.z = ang.tolist()
+        self.prev_pose = pose
+        self.pub["measured_cv"].publish(twist)
+
+    def spin(self):
+        rate = rospy.Rate(self.rate)
+        rospy.loginfo("mock_psm: %s ready at %g Hz (state DISABLED, like a dVRK console at start)",
+                      self.arm, self.rate)
+        while not rospy.is_shutdown():
+            with self.lock:
+                now = self._now()
+                if self.fault_at >= 0 and now >= self.fault_at:
+                    self.fault_at = -1.0
+                    self._publish_events(self.mock.inject_fault("fault injected by ~fault/fault_at", now))
+                self._publish_events(self.mock.tick(now))
+                stopped = self.stop_publishing_at >= 0 and now >= self.stop_publishing_at
+                if self.mock.publishing and not stopped:
+                    self._publish_state(now)
+            try:
+                rate.sleep()
+            except rospy.ROSInterruptException:
+                break
+
+
+def main():
+    rospy.init_node("mock_psm")
+    try:
+        node = MockPsmNode()
+    except (ValueError, cfg.ConfigError) as exc:
+        rospy.logfatal("mock_psm: %s" % exc)
+        raise SystemExit(2)
+    node.spin()

@@ -1,0 +1,133 @@
+"""ROS node of the simulated gamma probe (``rosrun dvrk_radioguide gamma_probe_sim.py``).
+
+Subscribes ``/<arm>/measured_cp`` (the jaw-tip pose in the PSM base frame, as the dVRK
+publishes it), publishes at ``~rate``:
+- ``/gamma_probe/reading`` (``dvrk_radioguide/ProbeReading``): cps, counts and dwell time, the
+  input of the localisation node (a driver for a real probe would publish the same);
+- ``/gamma_probe/cps`` (``std_msgs/Float64``): the same rate, for rqt_plot;
+- ``/gamma_probe/ground_truth/target`` (``geometry_msgs/PointStamped``, latched): the true
+  source, for evaluation only. No localisation code may read it.
+Parameters: ``~arm`` (PSM1), ``~target`` ([x, y, z] m in the PSM base frame; may be changed
+while running), ``~rate`` (10 Hz), ``~noise`` (none|paper|poisson, default from
+config/probe.yaml), ``~dwell_s`` (default 1/rate), ``~activity_scale``, ``~background_scale``,
+``~seed``, ``~probe_config``, ``~kinematics_config``, ``~max_pose_age`` (0.5 s), and for fault
+injection ``~stop_at`` (stop publishing that many seconds after start; < 0: never).
+"""
+import numpy as np
+import rospy
+from geometry_msgs.msg import PointStamped, PoseStamped
+from std_msgs.msg import Float64
+
+from ..counting_noise import NoiseModel
+from ..kinematics import PsmKinematics
+from ..probe_model import ProbeParams
+from ..simulated_probe import SimulatedProbe
+from .arm_client import pose_to_matrix
+from dvrk_radioguide.msg import ProbeReading
+
+READING_TOPIC = "/gamma_probe/reading"
+CPS_TOPIC = "/gamma_probe/cps"
+GROUND_TRUTH_TOPIC = "/gamma_probe/ground_truth/target"
+
+
+def parse_target(value):
+    """[x, y, z] from a list or a "x y z" / "[x, y, z]" string; ValueError otherwise."""
+    if isinstance(value, str):
+        value = value.replace("[", " ").replace("]", " ").replace(",", " ").split()
+    try:
+        target = np.array([float(v) for v in value], dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("~target must be three numbers x y z in metres, got %r" % (value,))
+    if target.shape != (3,) or not np.all(np.isfinite(target)):
+        raise ValueError("~target must be three finite numbers x y z in metres, got %r" % (value,))
+    return target
+
+
+class ProbeSimNode(object):
+    def __init__(self):
+        self.arm = rospy.get_param("~arm", "PSM1").strip("/")
+        self.rate = float(rospy.get_param("~rate", 10.0))
+        if not self.rate > 0:
+            raise ValueError("~rate must be > 0 Hz")
+        noise_cfg = NoiseModel.from_config(rospy.get_param("~probe_config", None))
+        noise = NoiseModel(rospy.get_param("~noise", noise_cfg.kind),
+                           dwell_s=float(rospy.get_param("~dwell_s", 1.0 / self.rate)),
+                           sigma_abs=noise_cfg.sigma_abs, sigma_rel=noise_cfg.sigma_rel)
+        params = ProbeParams.from_config(rospy.get_param("~probe_config", None))
+        params = params.replace(activity_scale=float(rospy.get_param("~activity_scale", params.activity_scale)),
+                                background_scale=float(rospy.get_param("~background_scale", params.background_scale)))
+        kin = PsmKinematics.from_config(rospy.get_param("~kinematics_config", None))
+        self.probe = SimulatedProbe(kin.probe_transform, params, noise, seed=int(rospy.get_param("~seed", 0)))
+        self.target = parse_target(rospy.get_param("~target"))
+        self.max_pose_age = float(rospy.get_param("~max_pose_age", 0.5))
+        self.stop_at = float(rospy.get_param("~stop_at", -1.0))
+        self.pose = None
+        self.pose_received = None
+        self.pub_reading = rospy.Publisher(READING_TOPIC, ProbeReading, queue_size=10)
+        self.pub_cps = rospy.Publisher(CPS_TOPIC, Float64, queue_size=10)
+        self.pub_truth = rospy.Publisher(GROUND_TRUTH_TOPIC, PointStamped, queue_size=1, latch=True)
+        rospy.Subscriber("/%s/measured_cp" % self.arm, PoseStamped, self._on_pose, queue_size=1)
+        self._publish_truth()
+        rospy.loginfo("gamma_probe_sim: arm %s, target %s m, %s, activity x%g",
+                      self.arm, self.target.tolist(), noise.describe(), params.activity_scale)
+
+    def _on_pose(self, msg):
+        self.pose = pose_to_matrix(msg.pose)
+        self.pose_received = rospy.get_rostime()
+
+    def _publish_truth(self):
+        msg = PointStamped()
+        msg.header.stamp = rospy.get_rostime()
+        msg.header.frame_id = "%s_base" % self.arm
+        msg.point.x, msg.point.y, msg.point.z = self.target.tolist()
+        self.pub_truth.publish(msg)
+
+    def _poll_target(self):
+        try:
+            target = parse_target(rospy.get_param("~target"))
+        except (KeyError, ValueError) as exc:
+            rospy.logwarn_throttle(5.0, "gamma_probe_sim: keeping the target: %s" % exc)
+            return
+        if not np.allclose(target, self.target):
+            self.target = target
+            self._publish_truth()
+            rospy.loginfo("gamma_probe_sim: target moved to %s m", target.tolist())
+
+    def spin(self):
+        start = rospy.get_rostime()
+        rate = rospy.Rate(self.rate)
+        cycle = 0
+        while not rospy.is_shutdown():
+            cycle += 1
+            if cycle % max(int(self.rate / 2), 1) == 0:
+                self._poll_target()
+            now = rospy.get_rostime()
+            stopped = self.stop_at >= 0 and (now - start).to_sec() >= self.stop_at
+            fresh = self.pose is not None and (now - self.pose_received).to_sec() <= self.max_pose_age
+            if stopped:
+                rospy.logwarn_once("gamma_probe_sim: fault injection: no more readings (~stop_at)")
+            elif not fresh:
+                rospy.logwarn_throttle(5.0, "gamma_probe_sim: no recent /%s/measured_cp (the dVRK publishes "
+                                            "none while DISABLED): no reading" % self.arm)
+            else:
+                cps, counts, _ = self.probe.read(self.pose, self.target)
+                msg = ProbeReading()
+                msg.header.stamp = now
+                msg.header.frame_id = "gamma_probe_tip"
+                msg.cps, msg.counts, msg.dwell_s = cps, counts, self.probe.noise.dwell_s
+                self.pub_reading.publish(msg)
+                self.pub_cps.publish(Float64(cps))
+            try:
+                rate.sleep()
+            except rospy.ROSInterruptException:
+                break
+
+
+def main():
+    rospy.init_node("gamma_probe_sim")
+    try:
+        node = ProbeSimNode()
+    except (ValueError, KeyError) as exc:
+        rospy.logfatal("gamma_probe_sim: %s" % exc)
+        raise SystemExit(2)
+    node.spin()
