@@ -14,7 +14,7 @@ float32/float64, CPU or CUDA): ``array_ops`` picks a tiny backend from the input
 formula below is written once against it.
 
 Edge cases, all continuous limits of the equations:
-- the geometric term is evaluated as r^2 / (q (q + d)) with q = sqrt(r^2 + d^2), which equals
+- the geometric term is evaluated as (r/q) (r/(q + d)) with q = sqrt(r^2 + d^2), which equals
   1 - d/sqrt(r^2 + d^2) but neither divides by d nor cancels at large d: d = 0 gives 1/2, the
   contact value; the result is never negative;
 - alpha >= 90 deg (the source at or behind the detector face) gives f = 0, background only
@@ -54,6 +54,7 @@ class _NumpyOps(object):
     cos = staticmethod(np.cos)
     abs = staticmethod(np.abs)
     atan2 = staticmethod(np.arctan2)
+    hypot = staticmethod(np.hypot)
     where = staticmethod(np.where)
     minimum = staticmethod(np.minimum)
     maximum = staticmethod(np.maximum)
@@ -118,6 +119,9 @@ class _TorchOps(object):
 
     def atan2(self, y, x):
         return self.torch.atan2(y, x)
+
+    def hypot(self, x, y):
+        return self.torch.hypot(x, self.asarray(y))
 
     def where(self, cond, a, b):
         return self.torch.where(cond, self.asarray(a), self.asarray(b))
@@ -290,9 +294,9 @@ def geometric_term(d_mm, params, ops=None):
     """1/2 (1 - 1/sqrt(r^2/d^2 + 1)), the solid-angle fraction, stable for d = 0 and d >> r."""
     ops = ops or array_ops(d_mm)
     d = ops.abs(ops.asarray(d_mm))
-    r2 = params.r_mm * params.r_mm
-    q = ops.sqrt(r2 + d * d)
-    return 0.5 * r2 / (q * (q + d))
+    r = params.r_mm
+    q = ops.hypot(d, r)  # sqrt(r^2 + d^2) without overflow
+    return 0.5 * (r / q) * (r / (q + d))
 
 
 def expected_cps_dist_angle(d_mm, alpha_rad, params=None, validate=True):

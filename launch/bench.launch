@@ -1,0 +1,23 @@
+<!-- The robot bench without the localisation method: mock PSM, simulated gamma probe, and a
+     scripted approach toward the target that prints the probe's CPS. Ends when the approach ends.
+     roslaunch dvrk_radioguide bench.launch target:="0.02 0.01 -0.225" -->
+<launch>
+  <arg name="arm" default="PSM1"/>
+  <arg name="target" default="0.02 0.01 -0.225"/>
+  <arg name="noise" default="paper"/>
+  <arg name="speed" default="0.01"/>
+  <node pkg="dvrk_radioguide" type="mock_psm.py" name="mock_psm" output="log">
+    <param name="arm" value="$(arg arm)"/>
+  </node>
+  <node pkg="dvrk_radioguide" type="gamma_probe_sim.py" name="gamma_probe_sim" output="log">
+    <param name="arm" value="$(arg arm)"/>
+    <param name="target" value="$(arg target)"/>
+    <param name="noise" value="$(arg noise)"/>
+  </node>
+  <node pkg="dvrk_radioguide" type="scripted_approach.py" name="scripted_approach" output="screen" required="true">
+    <param name="arm" value="$(arg arm)"/>
+    <param name="target" value="$(arg target)"/>
+    <param name="speed" value="$(arg speed)"/>
+    <param name="auto_confirm" value="true"/>
+  </node>
+</launch>
