@@ -100,9 +100,10 @@ class NoiseModel(object):
             cps = rate_a.copy()
         elif self.kind == "paper":
             sigma = np.sqrt(self.variance(rate_a))
-            cps = np.maximum(rate_a + sigma * generator.standard_normal(rate_a.shape), 0.0).astype(rate_a.dtype)
+            cps = np.asarray(np.maximum(rate_a + sigma * generator.standard_normal(rate_a.shape), 0.0),
+                             dtype=rate_a.dtype)
         else:
-            counts = generator.poisson(rate_a * self.dwell_s).astype(rate_a.dtype)
+            counts = np.asarray(generator.poisson(rate_a * self.dwell_s)).astype(rate_a.dtype)
             cps = counts / rate_a.dtype.type(self.dwell_s)
         if scalar:
             return float(cps), float(counts)
