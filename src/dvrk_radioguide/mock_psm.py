@@ -57,8 +57,10 @@ class MockPsm(object):
         """A ``state_command`` string."""
         was = self.sm.state
         events = self.sm.command(name, now)
-        if self.sm.state == ENABLED and was != ENABLED:
-            self._hold()  # power on where the arm is: no jump
+        if self.sm.state != was:
+            # Powering on (or pausing, disabling) happens where the arm is: no jump, and no
+            # setpoint left in the servo delay line to creep towards while powered down.
+            self._hold()
         if self.sm.is_homing and self.trajectory is None:
             self._start_trajectory(psm_model.HOME_JP, now)
         if not self.sm.is_busy:
@@ -86,10 +88,11 @@ class MockPsm(object):
             return []
         if not self.sm.can_move():
             return self.sm.motion_rejected("move_jp", now)
-        if self.trajectory is not None:
-            self.sm.set_busy(False, now)
+        events = []
+        if self.trajectory is not None:  # a new move replaces the running one: idle, then busy
+            events += self.sm.set_busy(False, now)
         self._start_trajectory(q, now)
-        return self.sm.set_busy(True, now)
+        return events + self.sm.set_busy(True, now)
 
     def hold(self, now):
         """Stop where the arm is (``hold`` topic)."""
