@@ -40,6 +40,13 @@ def test_on_axis_values_match_the_signal_budget(r_mm):
     np.testing.assert_allclose(got, BUDGET[r_mm], rtol=0.006, atol=0.006)
 
 
+def test_integer_and_list_inputs_are_taken_as_float():
+    assert float(expected_cps_dist_angle(10, 0, PAPER)) == pytest.approx(float(expected_cps_dist_angle(10.0, 0.0, PAPER)))
+    d, alpha = detection_geometry([0, 0, 0], [0, 0, 1], [[0, 0, 1], [1, 0, 0]])
+    np.testing.assert_allclose(d, [1000.0, 1000.0])
+    np.testing.assert_allclose(alpha, [0.0, math.pi / 2])
+
+
 def test_formula_against_a_direct_evaluation_of_eq1():
     d, alpha = 12.0, math.radians(35.0)
     p = PAPER.replace(activity_scale=2.5, background_scale=0.5)

@@ -63,7 +63,7 @@ class _NumpyOps(object):
     def asarray(x, like=None):
         x = np.asarray(x)
         if x.dtype.kind != "f":
-            target = np.asarray(like).dtype if like is not None else np.float64
+            target = np.asarray(like).dtype if like is not None else np.dtype(np.float64)
             x = x.astype(target if target.kind == "f" else np.float64)
         return x
 
@@ -120,17 +120,26 @@ class _TorchOps(object):
     def atan2(self, y, x):
         return self.torch.atan2(y, x)
 
+    # Python numbers stay numbers (no host-to-device copy per call on CUDA).
     def hypot(self, x, y):
-        return self.torch.hypot(x, self.asarray(y))
+        if not self.torch.is_tensor(y):
+            y = self.torch.full_like(x, y)
+        return self.torch.hypot(x, y)
 
     def where(self, cond, a, b):
-        return self.torch.where(cond, self.asarray(a), self.asarray(b))
+        if not self.torch.is_tensor(a) and not self.torch.is_tensor(b):
+            a = self.torch.full_like(cond, a, dtype=self.dtype)
+        return self.torch.where(cond, a, b)
 
     def minimum(self, a, b):
-        return self.torch.minimum(self.asarray(a), self.asarray(b))
+        if not self.torch.is_tensor(b):
+            return self.torch.clamp(a, max=b)
+        return self.torch.minimum(self.asarray(a), b)
 
     def maximum(self, a, b):
-        return self.torch.maximum(self.asarray(a), self.asarray(b))
+        if not self.torch.is_tensor(b):
+            return self.torch.clamp(a, min=b)
+        return self.torch.maximum(self.asarray(a), b)
 
     def clip(self, x, low, high):
         return self.torch.clamp(x, low, high)

@@ -159,12 +159,16 @@ class ArmClient(object):
             while missing() and time.time() < deadline and not rospy.is_shutdown():
                 self._lock.wait(0.05)
             result = missing()
-        if not result and self._pub_state.get_num_connections() == 0:
-            # Nobody listens to our commands yet: give the connection a moment.
-            while self._pub_state.get_num_connections() == 0 and time.time() < deadline:
+        if not result:
+            # The arm answers, but our command topics may not be connected yet: a servo_jp or
+            # move_jp published before the connection is made is lost without a word.
+            publishers = (("state_command", self._pub_state), ("servo_jp", self._pub_servo),
+                          ("move_jp", self._pub_move))
+            while any(p.get_num_connections() == 0 for _, p in publishers) and time.time() < deadline \
+                    and not rospy.is_shutdown():
                 time.sleep(0.01)
-            if self._pub_state.get_num_connections() == 0:
-                result.append("/%s/state_command (no subscriber)" % self.arm)
+            result += ["/%s/%s (no subscriber)" % (self.arm, name)
+                       for name, p in publishers if p.get_num_connections() == 0]
         return result
 
     # -- commands --------------------------------------------------------------------------
@@ -176,6 +180,10 @@ class ArmClient(object):
         msg.string = name
         self._pub_state.publish(msg)
         return generation
+
+    def state_command(self, name):
+        """Send any ``state_command`` string (enable, pause, resume...) without waiting."""
+        self._command(name)
 
     def _wait(self, predicate, timeout):
         deadline = time.time() + timeout
@@ -202,6 +210,12 @@ class ArmClient(object):
         The real console reports ``is_homed`` about 1 ms after the command and toggles
         ``is_busy`` before the homing move starts, so neither flag alone means "arrived".
         """
+        state = self.operating_state()
+        if state is not None and state[0] == "ENABLED" and state[1] and not state[2]:
+            # Already homed and idle: the arm changes nothing, so no operating_state would come
+            # (crtk_python_client returns at once too).
+            self._command("home")
+            return True
         generation = self._command("home")
         deadline = time.time() + timeout
 

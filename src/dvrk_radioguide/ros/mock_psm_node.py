@@ -35,17 +35,33 @@ from .crtk import OperatingState, StringStamped
 
 
 def matrix_to_pose(m, pose):
-    """Fill a geometry_msgs/Pose from a 4x4 matrix."""
+    """Fill a geometry_msgs/Pose from a 4x4 matrix.
+
+    Shepperd's method: the largest of w, x, y, z comes from the diagonal and the others from
+    sums and differences of the off-diagonal terms, so the result stays exact near 180 deg
+    rotations (the PSM's home orientation is one), where taking each sign from a difference
+    that is only rounding noise gives a wrong rotation.
+    """
     pose.position.x, pose.position.y, pose.position.z = (float(v) for v in m[:3, 3])
-    r = m[:3, :3]
-    w = np.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2.0
-    x = np.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2.0
-    y = np.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2.0
-    z = np.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2.0
-    x = np.copysign(x, r[2, 1] - r[1, 2])
-    y = np.copysign(y, r[0, 2] - r[2, 0])
-    z = np.copysign(z, r[1, 0] - r[0, 1])
-    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = x, y, z, w
+    r = np.asarray(m, dtype=float)[:3, :3]
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    k = int(np.argmax([trace, r[0, 0], r[1, 1], r[2, 2]]))
+    if k == 0:
+        s = 2.0 * np.sqrt(1.0 + trace)
+        w, x, y, z = 0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s
+    elif k == 1:
+        s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        w, x, y, z = (r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s
+    elif k == 2:
+        s = 2.0 * np.sqrt(1.0 - r[0, 0] + r[1, 1] - r[2, 2])
+        w, x, y, z = (r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s
+    else:
+        s = 2.0 * np.sqrt(1.0 - r[0, 0] - r[1, 1] + r[2, 2])
+        w, x, y, z = (r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s
+    if w < 0:  # one of the two equivalent quaternions, w >= 0
+        w, x, y, z = -w, -x, -y, -z
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
+        float(x), float(y), float(z), float(w))
     return pose
 
 
@@ -75,7 +91,6 @@ class MockPsmNode(object):
         self.rng = np.random.default_rng(int(rospy.get_param("~seed", 0)))
 
         self.lock = threading.Lock()
-        self.start = rospy.get_rostime()
         self.mock = MockPsm(self.arm, ServoJointModel.from_config(section),
                             rospy.get_param("~initial_jp", [0.0] * 6), 0.0)
         ns = "/%s/" % self.arm
@@ -95,6 +110,9 @@ class MockPsmNode(object):
             STATUS: rospy.Publisher(ns + "status", String, queue_size=20, latch=True),
             GOAL_REACHED: rospy.Publisher(ns + "goal_reached", Bool, queue_size=10, latch=True),
         }
+        # Time 0 of the mock (and of the ~fault/* times) is the stamp of the start-up
+        # operating_state (DISABLED, latched), so a client can tell when the node started.
+        self.start = rospy.get_rostime()
         self._publish_events(self.mock.startup_events)
         self.prev_pose = None
         self.subs = [
@@ -150,8 +168,9 @@ class MockPsmNode(object):
     def _on_command(self, msg):
         with self.lock:
             now = self._now()
+            was_homing = self.mock.sm.is_homing
             events = self.mock.command(msg.string, now)
-            homing_started = msg.string == "home" and self.mock.sm.is_homing
+            homing_started = self.mock.sm.is_homing and not was_homing
             self._publish_events(events)
             if homing_started and self.busy_toggle:
                 # The real console toggles is_busy true/false/true as homing starts: a client
@@ -233,7 +252,9 @@ class MockPsmNode(object):
             msg.name = [psm_model.JAW_JOINT_NAME]
             msg.position = [self.mock.jaw]
             self.pub[topic].publish(msg)
-        local_measured = self.kinematics.fk_jaw(q)
+        # As on the dVRK, measured_cp is the FK of the measured joints (noise included); the
+        # injected NaN sample is measured_js only, its Cartesian pose comes from the true joints.
+        local_measured = self.kinematics.fk_jaw(measured if np.all(np.isfinite(measured)) else q)
         local_setpoint = self.kinematics.fk_jaw(sp)
         for topic, local in (("measured_cp", local_measured), ("setpoint_cp", local_setpoint)):
             for prefix, m, frame in (("", self.base @ local, "%s_base" % self.arm),

@@ -1,0 +1,54 @@
+# Localisation controllers (dvrk_radioguide.modes.make_controller). Strict: an unknown section or
+# key is an error. Distances in mm here (probe-model scale), angles in degrees.
+
+scanner:
+  # Phase I adaptive scanning (dvrk_radioguide.scanner), as in the paper's Phase I section.
+  grid_size: 5            # 5 x 5 grid of pitch/yaw offsets (the paper's); odd
+  alpha0_deg: 30.0        # first round's half-range alpha_0 (paper: 30 deg)
+  gamma: 0.8              # alpha_{i+1} = gamma * alpha_i (paper: 0.8)
+  alpha_min_deg: 10.0     # floor on alpha (ours; first reached in round 7, i.e. only in scan mode)
+  min_rounds: 2           # Phase I always scans this many rounds (paper: 2, i.e. 52 steps)
+  max_rounds: 5           # more rounds while the blurred peak is on the grid's edge, up to this (ours)
+  # Reading per grid point: raw (default) or filtered. The Kalman filter needs more than a
+  # dozen steps to follow a jump in rate (config/probe.yaml) and the probe jumps between grid
+  # points every step, so a filtered grid smears along the visit path; the blur below is the
+  # paper's smoothing.
+  grid_cps: raw
+  blur_sigma_cells: 1.0   # Gaussian blur sigma in cells; normalised over the valid cells (0: off)
+  tie_tolerance: 1.0e-9   # blurred values this close (fraction of the grid's spread) tie -> nearest the centre
+  # Advance after each round: this fraction of the on-axis distance that the probe model gives
+  # for the blurred peak rate at the believed activity, clipped to [min, max] mm. The cap keeps
+  # a step within what the arm follows in one 0.1 s cycle.
+  advance_fraction: 0.5
+  advance_min_mm: 1.0
+  advance_max_mm: 10.0
+  ik_max_iters: 50        # batched damped-least-squares IK iterations per grid/advance pose
+
+angle_module:
+  # Fit of the Corrected Solid Angle Model to the probe history (dvrk_radioguide.angle_module):
+  # source position and activity by batched Levenberg-Marquardt.
+  iterations: 30              # fixed LM iterations
+  lambda0: 0.01               # initial damping, relative to the normal matrix's diagonal
+  max_step_mm: 20.0           # largest position update per iteration
+  fd_step_mm: 1.0e-4          # forward-difference step of the position Jacobian
+  sigma_floor_cps: 0.05       # added to each reading's sd; the only weight when the noise is 'none'
+  activity_prior_rel_sigma: 1.0  # Gaussian prior on the activity, sd relative to the believed one (0: none)
+  activity_min: 1.0e-3        # activity bounds, relative to the believed activity
+  activity_max: 1000.0
+  min_samples: 8              # fewer usable samples: no fit, ok false
+  chi2_max: 4.0               # reduced chi^2 above this: ok false
+  init_distance_min_mm: 5.0   # Phase I start: tip + clip(implied distance) * peak axis
+  init_distance_max_mm: 120.0
+
+stop_rule:
+  # "Localised" from observations only (dvrk_radioguide.stop_rule).
+  max_distance_mm: 3.0    # estimated source within this of the tip
+  max_sigma_mm: 1.5       # and the estimate's sqrt(trace cov) at most this
+  level_fraction: 0.5     # and the reading level >= this fraction of the model's rate at the estimate
+  min_cps: 2.0            # and the reading level >= this
+
+scan:
+  # The adaptive-scanning baseline (mode 'scan'): rounds until localised or the cap.
+  max_steps: 600          # step cap (the paper's success criterion uses 150; scanning needs more)
+  history_capacity: 208   # the angle module fits the latest 208 samples (8 rounds)
+  warm_start: true        # each fit also starts from the previous estimate

@@ -1,0 +1,83 @@
+"""Shared pieces of the rostest nodes (test/rostest_*.py): recording topics and waiting on them."""
+import threading
+import time
+
+import rospy
+
+from dvrk_radioguide.ros.arm_client import pose_to_matrix
+
+
+class Recorder(object):
+    """Every message of one topic, with its arrival ROS time, in arrival order."""
+
+    def __init__(self, topic, msg_type):
+        self.topic = topic
+        self._lock = threading.Lock()
+        self._items = []
+        self._sub = rospy.Subscriber(topic, msg_type, self._callback, queue_size=1000)
+
+    def _callback(self, msg):
+        with self._lock:
+            self._items.append((rospy.get_rostime(), msg))
+
+    def items(self, start=0):
+        """(arrival, message) pairs from index ``start`` on."""
+        with self._lock:
+            return list(self._items[start:])
+
+    def messages(self, start=0):
+        return [m for _, m in self.items(start)]
+
+    def __len__(self):
+        with self._lock:
+            return len(self._items)
+
+    def wait_for(self, predicate, timeout, start=0):
+        """The first message from index ``start`` on for which ``predicate(msg)`` holds, or None."""
+        deadline = time.time() + timeout
+        while True:
+            for msg in self.messages(start):
+                if predicate(msg):
+                    return msg
+            if time.time() > deadline or rospy.is_shutdown():
+                return None
+            time.sleep(0.01)
+
+    def wait_count(self, n, timeout, start=0):
+        """True once at least ``n`` messages arrived from index ``start`` on."""
+        deadline = time.time() + timeout
+        while len(self) - start < n:
+            if time.time() > deadline or rospy.is_shutdown():
+                return False
+            time.sleep(0.01)
+        return True
+
+
+def wait_until(predicate, timeout, step=0.01):
+    """Poll ``predicate()`` until it is true (returns True) or ``timeout`` s pass (False)."""
+    deadline = time.time() + timeout
+    while not predicate():
+        if time.time() > deadline or rospy.is_shutdown():
+            return False
+        time.sleep(step)
+    return True
+
+
+def wait_for_text(store, text, timeout, start=0):
+    """True once ``text`` is in ``store[start:]`` (ArmClient.warnings / .errors)."""
+    return wait_until(lambda: any(text in t for t in list(store)[start:]), timeout)
+
+
+def by_stamp(recorder):
+    """{header stamp (ns): message} of everything a recorder holds."""
+    return {m.header.stamp.to_nsec(): m for m in recorder.messages()}
+
+
+def pose_matrix_of(msg):
+    """4x4 matrix of a PoseStamped."""
+    return pose_to_matrix(msg.pose)
+
+
+def state_tuples(messages):
+    """(state, is_homed, is_busy) of crtk OperatingState messages."""
+    return [(m.state, m.is_homed, m.is_busy) for m in messages]
