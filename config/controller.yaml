@@ -15,7 +15,17 @@ scanner:
   # paper's smoothing.
   grid_cps: raw
   blur_sigma_cells: 1.0   # Gaussian blur sigma in cells; normalised over the valid cells (0: off)
-  tie_tolerance: 1.0e-9   # blurred values this close (fraction of the grid's spread) tie -> nearest the centre
+  # Peak: plateau (default) takes the tied cell nearest the middle of the tied cells, argmax the
+  # strict maximum (ties to the cell nearest the centre). Cells tie with the maximum when within
+  # tie_tolerance of the grid's spread or tie_noise_sd noise sd of a blurred cell (noise model).
+  # Why: within the probe's cone atan(2r/l) = 20.7 deg the model's rate does not depend on the
+  # angle, so several cells read the same up to noise, and a strict argmax then picks a cell at
+  # random up to 20 deg off. Tuned in closed loop (perfect tracking, paper noise, 64 arms, source
+  # 30/50/70 mm, up to 40 deg off axis): argmax 70 % at 50 mm; plateau 0.2/off 100 % at 50 mm
+  # but 45 % at 70 mm; plateau 0.1 / 3 sd: 100 % at 30, 50 and 70 mm.
+  peak_rule: plateau
+  tie_tolerance: 0.1
+  tie_noise_sd: 3.0
   # Advance after each round: this fraction of the on-axis distance that the probe model gives
   # for the blurred peak rate at the believed activity, clipped to [min, max] mm. The cap keeps
   # a step within what the arm follows in one 0.1 s cycle.

@@ -24,6 +24,9 @@ from .probe_model import ProbeParams
 
 CONFIG_FILE = ("config", "episodes.yaml")
 NOISE_NAMES = ("paper", "poisson")
+#: Iterations of the reachability IK. On 1500 points drawn at sigma = 70 mm, 20, 30, 50 and 100
+#: iterations accept the same points; 30 leaves a margin (an unreachable point costs all of them).
+IK_ITERS = 30
 
 _NOISE_SECTION = {
     "activity_scale": config.Field(float, 1.0, "source activity relative to the paper's calibration source", low=0.0),
@@ -156,7 +159,8 @@ class EpisodeSetup(object):
         PSM_base origin) through the point, i.e. looking down the instrument shaft, and the
         axis along the line from the start tip to the point (arriving head-on). Each is the
         start orientation turned by the shortest rotation onto that axis. A point is reachable
-        if either IK converges (1e-6 m, 1e-6 rad) to joints inside the shrunk limits.
+        if either IK converges (1e-6 m, 1e-6 rad, ``IK_ITERS`` iterations) to joints inside the
+        shrunk limits.
         """
         points = np.asarray(points, dtype=float)
         if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
@@ -182,7 +186,7 @@ class EpisodeSetup(object):
             kin = self.kinematics
             q, ok = kin.ik_probe(torch.as_tensor(poses, dtype=kin.dtype, device=kin.device),
                                  torch.as_tensor(np.tile(self.start_q, (len(rows), 1)), dtype=kin.dtype,
-                                                 device=kin.device), max_iters=100)
+                                                 device=kin.device), max_iters=IK_ITERS)
             q = q.detach().cpu().numpy().astype(float)
             ok = ok.cpu().numpy() & usable & valid & np.all((q >= lower) & (q <= upper), axis=1)
             ok_any[rows[ok]] = True

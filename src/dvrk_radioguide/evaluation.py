@@ -64,7 +64,7 @@ Z_95 = 1.959963984540054
 EpisodeResults = collections.namedtuple(
     "EpisodeResults",
     "targets success hit_phase1 hit_phase2 declared declared_distance_mm end_reason steps "
-    "phase1_steps phase2_steps min_distance_mm wall_s")
+    "phase1_steps phase2_steps min_distance_mm cycles wall_s")
 
 
 class EvaluationError(ValueError):
@@ -153,8 +153,10 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
     obs = builder.reset(q, cps)
     controller.reset(obs)
     active = torch.ones(batch, dtype=torch.bool, device=device)
+    cycles = 0
 
     while bool(active.any()):
+        cycles += 1
         decision = controller.act(obs)
         stopping = active & (torch.as_tensor(decision.done, device=device)
                              | torch.as_tensor(decision.localized, device=device))
@@ -213,7 +215,7 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
                 d = sim.last_info["distance_mm"]
                 state["min_d"] = torch.where(refill, d, state["min_d"])
         last_d = d.clone()
-    return EpisodeResults(targets=targets, wall_s=time.perf_counter() - t0, **out)
+    return EpisodeResults(targets=targets, cycles=cycles, wall_s=time.perf_counter() - t0, **out)
 
 
 def _mean_or_none(values):
@@ -243,7 +245,7 @@ def score(results, mode, sigma_mm, radius_mm=5.0):
         "paper_success_rate": PAPER_SUCCESS.get(mode, {}).get(float(sigma_mm)),
         "paper_phase1_steps": PAPER_STEPS.get(mode, (None, None))[0],
         "paper_phase2_steps": PAPER_STEPS.get(mode, (None, None))[1],
-        "wall_s": results.wall_s,
+        "cycles": results.cycles, "wall_s": results.wall_s,
     }
 
 

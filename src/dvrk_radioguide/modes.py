@@ -101,7 +101,7 @@ class PhaseOneController(Controller):
         self.dtype, self.device = kinematics.dtype, kinematics.device
         self.history = ProbeHistory(n, history_capacity, self.dtype, self.device)
         self.scanner = Scanner(kinematics, probe_params, n, config["scanner"], history=self.history,
-                               record_rounds=record_rounds)
+                               record_rounds=record_rounds, noise=noise)
         self.angle = AngleModule(probe_params, noise, config["angle_module"], self.dtype, self.device)
         self.stop_rule = StopRule(probe_params, config["stop_rule"])
         z = lambda *s: torch.zeros(*s, dtype=self.dtype, device=self.device)  # noqa: E731

@@ -52,7 +52,11 @@ SCANNER_SCHEMA = {
     "max_rounds": Field(int, 5, "cap on Phase I rounds while the peak stays on the grid's edge", low=1, high=100),
     "grid_cps": Field(str, "raw", "reading per grid point: raw or (Kalman) filtered", choices=("raw", "filtered")),
     "blur_sigma_cells": Field(float, 1.0, "Gaussian blur sigma in grid cells (0: no blur)", low=0.0, high=10.0),
-    "tie_tolerance": Field(float, 1e-9, "blurred values this close (fraction of the grid's spread) tie", low=0.0, high=1.0),
+    "peak_rule": Field(str, "plateau", "argmax, or plateau: the middle of the cells tied within tie_tolerance",
+                       choices=("argmax", "plateau")),
+    "tie_tolerance": Field(float, 0.1, "blurred values this close (fraction of the grid's spread) tie", low=0.0, high=1.0),
+    "tie_noise_sd": Field(float, 3.0, "ties also within this many noise sd of a blurred cell (0: off)",
+                          low=0.0, high=100.0),
     "advance_fraction": Field(float, 0.5, "fraction of the implied source distance advanced per round", low=0.0, high=1.0),
     "advance_min_mm": Field(float, 1.0, "smallest advance per round (mm)", low=0.0, high=100.0),
     "advance_max_mm": Field(float, 10.0, "largest advance per round (mm)", low=0.0, high=100.0),
@@ -142,7 +146,7 @@ class Scanner(object):
     ``record_rounds`` is how many finished rounds per arm are kept for plots.
     """
 
-    def __init__(self, kinematics, probe_params, n, config, history=None, record_rounds=None):
+    def __init__(self, kinematics, probe_params, n, config, history=None, record_rounds=None, noise=None):
         self.kin = kinematics
         self.params = probe_params
         self.n = int(n)
@@ -163,8 +167,12 @@ class Scanner(object):
         self._u_yaw = u[jj.flatten()]
         c = (g - 1) / 2.0
         self._radius2 = ((ii.flatten() - c) ** 2 + (jj.flatten() - c) ** 2).to(dt)
+        self._cell_i, self._cell_j = ii.flatten().to(dt), jj.flatten().to(dt)
         self._edge = (ii.flatten() == 0) | (ii.flatten() == g - 1) | (jj.flatten() == 0) | (jj.flatten() == g - 1)
         self.blur = blur_matrix(g, self.cfg["blur_sigma_cells"], dt, dev)
+        # sd of a blurred cell relative to one reading's (independent readings), grid average
+        self._blur_noise = float((self.blur.pow(2).sum(-1).sqrt() / self.blur.sum(-1)).mean())
+        self.noise = noise
         self._rows = torch.arange(self.n, device=dev)
         self._allocate()
 
@@ -310,8 +318,20 @@ class Scanner(object):
         low = torch.where(valid, blurred, -neg).min(-1).values
         empty = ~valid.any(-1)
         spread = torch.where(empty, torch.zeros_like(top), top - low)
-        cand = valid & (blurred >= (top - self.cfg["tie_tolerance"] * spread).unsqueeze(-1))
-        key = torch.where(cand, self._radius2.expand_as(blurred), torch.full_like(blurred, float("inf")))
+        tol = self.cfg["tie_tolerance"] * spread
+        if self.noise is not None and self.cfg["tie_noise_sd"] > 0:
+            sd = torch.sqrt(self.noise.variance(top.clamp_min(0.0)).clamp_min(0.0))
+            tol = torch.maximum(tol, self.cfg["tie_noise_sd"] * self._blur_noise * sd)
+        cand = valid & (blurred >= (top - tol).unsqueeze(-1))
+        if self.cfg["peak_rule"] == "plateau":
+            # the candidate cell nearest the candidates' centroid (the middle of a flat top)
+            cw = cand.to(blurred.dtype)
+            ci = (cw * self._cell_i).sum(-1) / cw.sum(-1).clamp_min(1.0)
+            cj = (cw * self._cell_j).sum(-1) / cw.sum(-1).clamp_min(1.0)
+            dist2 = (self._cell_i - ci.unsqueeze(-1)) ** 2 + (self._cell_j - cj.unsqueeze(-1)) ** 2
+            key = torch.where(cand, dist2 + 1e-6 * self._radius2, torch.full_like(blurred, float("inf")))
+        else:
+            key = torch.where(cand, self._radius2.expand_as(blurred), torch.full_like(blurred, float("inf")))
         peak = torch.where(empty, torch.full_like(idx, self.centre_cell), key.argmin(-1))
         peak_cps = torch.where(empty, torch.zeros_like(top), blurred.gather(-1, peak[:, None]).squeeze(-1))
         alpha = self.alpha[idx]

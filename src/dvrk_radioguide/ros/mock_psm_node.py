@@ -12,9 +12,11 @@ Parameters (private): ``arm`` (PSM1), ``rate`` (100 Hz), ``config`` (config/mock
 ``duplicate_state_messages`` (true: each operating_state change is sent twice, as the real
 console does), ``homing_busy_toggle`` (true: busy goes true/false/true as homing starts, as
 observed on the real console). Fault injection (all disabled by default, times in seconds after
-start on the node's clock): ``fault/stop_publishing_at``, ``fault/fault_at``,
-``fault/joint_noise_std`` (rad or m added to measured_js), ``fault/nan_at`` (one measured_js
-sample whose positions are NaN).
+start on the node's clock, start being the stamp of the latched start-up operating_state):
+``fault/stop_publishing_at`` (the periodic topics go silent, the state stays as it is),
+``fault/fault_at`` (FAULT with an error text), ``fault/joint_noise_std`` (rad or m added to
+measured_js; measured_cp is the FK of the noisy joints, as on the real arm), ``fault/nan_at``
+(one measured_js sample whose positions are NaN; that tick's measured_cp stays finite).
 """
 import threading
 
@@ -254,7 +256,9 @@ class MockPsmNode(object):
             self.pub[topic].publish(msg)
         # As on the dVRK, measured_cp is the FK of the measured joints (noise included); the
         # injected NaN sample is measured_js only, its Cartesian pose comes from the true joints.
-        local_measured = self.kinematics.fk_jaw(measured if np.all(np.isfinite(measured)) else q)
+        local_true = self.kinematics.fk_jaw(q)
+        noisy = self.noise_std > 0 and np.all(np.isfinite(measured))
+        local_measured = self.kinematics.fk_jaw(measured) if noisy else local_true
         local_setpoint = self.kinematics.fk_jaw(sp)
         for topic, local in (("measured_cp", local_measured), ("setpoint_cp", local_setpoint)):
             for prefix, m, frame in (("", self.base @ local, "%s_base" % self.arm),
@@ -264,7 +268,7 @@ class MockPsmNode(object):
                 msg.header.frame_id = frame
                 matrix_to_pose(m, msg.pose)
                 self.pub[prefix + topic].publish(msg)
-        pose = self.base @ local_measured
+        pose = self.base @ local_true  # measured_cv from the joint model's motion, not differenced noise
         twist = TwistStamped()
         twist.header.stamp = stamp
         twist.header.frame_id = "%s_base" % self.arm
