@@ -37,7 +37,7 @@ scanner:
 angle_module:
   # Fit of the Corrected Solid Angle Model to the probe history (dvrk_radioguide.angle_module):
   # source position and activity by batched Levenberg-Marquardt.
-  iterations: 30              # fixed LM iterations
+  iterations: 15              # fixed LM iterations (10 already converge on scan histories; more cost time)
   lambda0: 0.01               # initial damping, relative to the normal matrix's diagonal
   max_step_mm: 20.0           # largest position update per iteration
   fd_step_mm: 1.0e-4          # forward-difference step of the position Jacobian
@@ -45,6 +45,11 @@ angle_module:
   activity_prior_rel_sigma: 1.0  # Gaussian prior on the activity, sd relative to the believed one (0: none)
   activity_min: 1.0e-3        # activity bounds, relative to the believed activity
   activity_max: 1000.0
+  # Extra starts at restart_radius_mm around the chosen one, iterated together (cost x (1 +
+  # restarts)); the cone's kink in f(alpha) leaves shallow local minima: on 1024 noiseless
+  # Phase-I-like histories, 4 of 1024 fits ended > 1 mm off without restarts, none with 4.
+  restarts: 4
+  restart_radius_mm: 5.0
   min_samples: 8              # fewer usable samples: no fit, ok false
   chi2_max: 4.0               # reduced chi^2 above this: ok false
   init_distance_min_mm: 5.0   # Phase I start: tip + clip(implied distance) * peak axis
@@ -54,11 +59,26 @@ stop_rule:
   # "Localised" from observations only (dvrk_radioguide.stop_rule).
   max_distance_mm: 3.0    # estimated source within this of the tip
   max_sigma_mm: 1.5       # and the estimate's sqrt(trace cov) at most this
+  # and the probe pointing at it: estimate at most this far off the axis. Without it, one of
+  # 512 seeded Poisson histories (activity 20) was declared 9.6 mm from the source (a weaker
+  # source fitted 1.4 mm away, 42 deg off axis); with it, none in five seeds.
+  max_angle_deg: 30.0
   level_fraction: 0.5     # and the reading level >= this fraction of the model's rate at the estimate
+                          # (its distance, its angle from the axis the level was read along, its activity)
   min_cps: 2.0            # and the reading level >= this
 
 scan:
   # The adaptive-scanning baseline (mode 'scan'): rounds until localised or the cap.
   max_steps: 600          # step cap (the paper's success criterion uses 150; scanning needs more)
-  history_capacity: 208   # the angle module fits the latest 208 samples (8 rounds)
+  history_capacity: 156   # the angle module fits the latest 156 samples (6 rounds)
   warm_start: true        # each fit also starts from the previous estimate
+  # Between rounds (ours, beyond the paper's Phase I, which fixes only its first rounds):
+  # a peak on the grid's edge means the direction was not bracketed: reorient without advancing
+  # and keep alpha (instead of advancing in a direction that may be off by more than alpha).
+  turn_on_edge: true
+  # A round whose blurred peak fell below this fraction of the best earlier round's means the
+  # probe passed or lost the source: go back to that round's peak pose and rescan from alpha0
+  # (0: off). With both, evaluate.py --mode scan --sigma-mm 30 --runs 128 (paper noise) went from
+  # 76 % to 81 % success, no false self-stop; the misses are sources > 75 deg off the start axis
+  # or > 90 mm away, where the 0.1 s readings hold no usable signal.
+  backtrack_fraction: 0.5

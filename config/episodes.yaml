@@ -25,6 +25,12 @@ spread:
   sigmas_mm: [30.0, 50.0, 70.0]
   # A drawn target is redrawn when it is closer than this to the start tip ...
   min_start_distance_mm: 5.0
+  # ... or when it lies less than this far in front of the start tip's detector face, along
+  # the start probe axis: the source is in the phantom (tissue) the probe looks down into, not
+  # in the gas above it. Behind the face the probe model gives background only, so no method
+  # could find such a source from its signal (the paper's formula taken literally gives
+  # negative rates there instead; see docs/episodes.md).
+  min_depth_mm: 5.0
   # ... or when the probe tip cannot be put on it within the joint limits shrunk by these
   # margins (batched IK, see docs/episodes.md).
   margin_rad: 0.05      # revolute joints
@@ -60,5 +66,5 @@ noise_poisson:
 evaluation:
   runs: 3200           # per mode and spread: the paper's 50 sets of 64 environments
   seed: 0
-  batch_size: 800      # environments stepped together (see docs/episodes.md for the choice)
+  batch_size: 64       # arms stepped together: 64, 128 and 256 ran equally fast here (docs/episodes.md)
   dtype: float64       # the evaluation's simulator and controllers run in float64

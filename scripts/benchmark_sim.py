@@ -8,7 +8,7 @@
 3. Wall time of the full scan table (3 spreads x 3200 runs): extrapolated from a smaller run at
    the evaluation's batch size, stated as such.
 
-Usage: benchmark_sim.py [--device cpu|cuda] [--threads 2] [--quick]
+Usage: benchmark_sim.py [--device cpu|cuda] [--threads 1] [--quick]
 ``run(print_fn=print) -> dict`` returns the figures for a combined benchmark.
 """
 import argparse
@@ -108,20 +108,24 @@ def evaluation_estimate(runs_per_sigma, batch_size, device, full_runs=3200):
             "batch_size": batch_size}
 
 
-def run(print_fn=print, device="cpu", threads=2, quick=False):
-    torch.set_num_threads(threads)
+def run(print_fn=print, device="cpu", threads=1, quick=False):
+    """All figures; the simulator at 1 and 2 torch threads, the rest at ``threads``."""
     results = {"device": device, "threads": threads, "load_average_start": _load_average()}
-    print_fn("Batched simulator, %s, %d torch threads (1-min load average %.2f at start; the machine is shared)"
-             % (device, threads, results["load_average_start"]))
+    print_fn("Batched simulator on %s (1-min load average %.2f at start; the machine may be shared)"
+             % (device, results["load_average_start"]))
     steps = 20 if quick else 100
     rates = {}
-    for dtype in (torch.float32, torch.float64):
-        name = str(dtype).replace("torch.", "")
-        for n in SIZES:
-            rate = sim_rate(n, dtype, device, steps)
-            rates["%s_%d" % (name, n)] = rate
-            print_fn("  sim step  %-7s N=%-5d %12.0f env-steps/s  (%.2f ms per step)" % (name, n, rate, 1e3 * n / rate))
+    for n_threads in (1, 2):
+        torch.set_num_threads(n_threads)
+        for dtype in (torch.float32, torch.float64):
+            name = str(dtype).replace("torch.", "")
+            for n in SIZES:
+                rate = sim_rate(n, dtype, device, steps)
+                rates["%s_%d_threads%d" % (name, n, n_threads)] = rate
+                print_fn("  sim step  %d thread(s) %-7s N=%-5d %12.0f env-steps/s  (%.2f ms per step)"
+                         % (n_threads, name, n, rate, 1e3 * n / rate))
     results["sim_env_steps_per_s"] = rates
+    torch.set_num_threads(threads)
 
     times = controller_step_times(60 if quick else 400, device)
     results["scan_act_batch1_s"] = {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99)),
@@ -148,7 +152,7 @@ def run(print_fn=print, device="cpu", threads=2, quick=False):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the controller and evaluation")
     parser.add_argument("--quick", action="store_true", help="fewer steps and runs (a smoke test)")
     args = parser.parse_args(argv)
     run(device=args.device, threads=args.threads, quick=args.quick)

@@ -65,7 +65,7 @@ def test_targets_follow_the_spread_statistically(setup):
     assert np.all(np.abs(raw.std(axis=0) / 70.0 - 1.0) < 0.05)
 
 
-def test_every_target_is_reachable_and_away_from_the_start(setup, kdl=None):
+def test_every_target_is_reachable_and_away_from_the_start(setup):
     kdl = PsmKinematics.from_config()
     targets = setup.draw_targets(70.0, 40, seed=5)
     ok, q = setup.reachable(targets, return_q=True)

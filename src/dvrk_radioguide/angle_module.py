@@ -6,16 +6,15 @@ and the activity scale s; the background is the probe config's (b C2). The fit i
 Levenberg-Marquardt in torch with a fixed number of iterations and no Python loop over the batch:
 
 - residuals e = cps - (s A(p) + b C2), with A the model's rate for unit activity and no
-  background; the Jacobian in p by a forward difference (all four evaluations of the model in
-  one broadcast call per iteration), in s exactly (A);
+  background; the Jacobian in s is A, in p the chain rule through the detection geometry with
+  forward differences of the model in d and alpha (see ``_linearise``);
 - weights 1 / (noise.variance(max(prediction, background)) + sigma_floor^2), re-evaluated at each
   accepted iterate (iteratively reweighted, so Poisson readings are weighted by their expected
   variance, not by the noisy reading); both sides of every accept test use the same weights;
 - an optional Gaussian prior on s around the believed activity (relative sigma), because from a
   tip that has not moved much, distance and activity are nearly interchangeable;
 - several starts per arm (e.g. the Phase I guess tip + d_est * peak axis, and the previous
-  estimate); the lowest final cost wins.
-
+  estimate): the one with the lowest cost is iterated.
 Outputs per arm (``AngleEstimate``): source position (N, 3) m, activity (N,), position
 covariance (N, 3, 3) mm^2 (inflated by the reduced chi^2 when that exceeds 1), a scalar
 uncertainty sigma_mm = sqrt(trace), the angle between the current probe axis and the direction
@@ -29,13 +28,24 @@ from collections import namedtuple
 import torch
 
 from .config import Field
-from .probe_model import detection_geometry, expected_cps
+from .probe_model import detection_geometry, expected_cps, expected_cps_dist_angle
+
+#: Directions of the restarts (then normalised): a tetrahedron, its mirror (together the cube's
+#: corners), then the 6 axis directions.
+RESTART_DIRECTIONS = torch.tensor([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1],
+                                   [-1, -1, -1], [-1, 1, 1], [1, -1, 1], [1, 1, -1],
+                                   [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
+                                  dtype=torch.float64)
+RESTART_DIRECTIONS = RESTART_DIRECTIONS / RESTART_DIRECTIONS.norm(dim=-1, keepdim=True)
+
+#: Forward-difference step in the detection angle (rad) for d A / d alpha.
+FD_STEP_RAD = 1e-6
 
 AngleEstimate = namedtuple("AngleEstimate",
                            "source activity cov_mm2 sigma_mm angle_rad distance_mm chi2 n_used ok")
 
 ANGLE_MODULE_SCHEMA = {
-    "iterations": Field(int, 30, "Levenberg-Marquardt iterations (fixed)", low=1, high=500),
+    "iterations": Field(int, 15, "Levenberg-Marquardt iterations (fixed)", low=1, high=500),
     "lambda0": Field(float, 1e-2, "initial LM damping (relative to the diagonal)", low=1e-12, high=1e6),
     "max_step_mm": Field(float, 20.0, "largest position change per iteration (mm)", low=0.01, high=1000.0),
     "fd_step_mm": Field(float, 1e-4, "finite-difference step for the position Jacobian (mm)", low=1e-8, high=1.0),
@@ -45,6 +55,8 @@ ANGLE_MODULE_SCHEMA = {
                                       low=0.0, high=100.0),
     "activity_min": Field(float, 1e-3, "lower bound on s, relative to the believed activity", low=1e-9, high=1.0),
     "activity_max": Field(float, 1e3, "upper bound on s, relative to the believed activity", low=1.0, high=1e9),
+    "restarts": Field(int, 4, "extra LM starts around the chosen start (0-14), iterated in parallel", low=0, high=14),
+    "restart_radius_mm": Field(float, 5.0, "distance of the extra starts from the chosen start (mm)", low=0.0, high=100.0),
     "min_samples": Field(int, 8, "fewer usable samples: no fit (ok False)", low=5, high=100000),
     "chi2_max": Field(float, 4.0, "reduced chi^2 above this: ok False (model does not explain the data)",
                       low=0.0, high=1e9),
@@ -96,11 +108,34 @@ class AngleModule(object):
         var = self.noise.variance(rate.clamp_min(self.background))
         return 1.0 / (var + self.cfg["sigma_floor_cps"] ** 2)
 
-    def _evaluate(self, p_mm, tips, axes, h):
-        """Unit-activity rates A at p and at p + h e_x, e_y, e_z: (M, 4, H)."""
-        offsets = torch.zeros(4, 3, dtype=self.dtype, device=self.device)
-        offsets[1:] = torch.eye(3, dtype=self.dtype, device=self.device) * h
-        sources = (p_mm.unsqueeze(1) + offsets) * 1e-3  # (M, 4, 3) m
+    def _linearise(self, p_mm, s, tips, axes, unit_axes):
+        """Unit-activity rates A (M, H) at sources ``p_mm`` (M, 3) and d pred / d (p, s) (M, H, 4).
+
+        The model is the probe model's (A(d, alpha) = ``expected_cps_dist_angle``, geometry by
+        ``detection_geometry``); its derivatives in d and alpha are forward differences of that
+        one implementation, chained with the exact gradients of d = |v| and of the angle alpha
+        between the axis u and v = source - tip: grad d = v/d, grad alpha = (cos(alpha) v/d - u) /
+        (d sin(alpha)) (0 where sin(alpha) vanishes: f is flat inside the cone there).
+        """
+        source_m = (p_mm * 1e-3).unsqueeze(1)
+        d, alpha = detection_geometry(tips, axes, source_m, validate=False)
+        hd, ha = self.cfg["fd_step_mm"], FD_STEP_RAD
+        a0 = expected_cps_dist_angle(d, alpha, self.unit, validate=False)
+        a_d = (expected_cps_dist_angle(d + hd, alpha, self.unit, validate=False) - a0) / hd
+        a_a = (expected_cps_dist_angle(d, alpha + ha, self.unit, validate=False) - a0) / ha
+        v = p_mm.unsqueeze(1) - tips * 1e3
+        vhat = v / d.clamp_min(1e-12).unsqueeze(-1)
+        cos_a = torch.cos(alpha).unsqueeze(-1)
+        sin_a = torch.sin(alpha)
+        safe = sin_a > 1e-9
+        grad_a = (cos_a * vhat - unit_axes) / (d * sin_a).clamp_min(1e-300).unsqueeze(-1)
+        grad_a = torch.where(safe.unsqueeze(-1), grad_a, torch.zeros_like(grad_a))
+        jac_p = s[:, None, None] * (a_d.unsqueeze(-1) * vhat + a_a.unsqueeze(-1) * grad_a)
+        return a0, torch.cat([jac_p, a0.unsqueeze(-1)], -1)
+
+    def unit_rates(self, tips, axes, sources):
+        """Model rates for unit activity, no background: tips/axes (N, H, 3), sources (N, K, 3)
+        -> (N, K, H)."""
         return expected_cps(tips.unsqueeze(1), axes.unsqueeze(1), sources.unsqueeze(2), self.unit, validate=False)
 
     # -- the fit ------------------------------------------------------------------------------
@@ -151,29 +186,41 @@ class AngleModule(object):
         cps = torch.where(good, cps, z)
         tips = torch.where(good.unsqueeze(-1), tips, z)
         axes = torch.where(good.unsqueeze(-1), axes, torch.tensor([0.0, 0.0, 1.0], dtype=dt, device=dev))
+        unit_axes = axes / axes.norm(dim=-1, keepdim=True)
+        mask = good.to(dt)
         n_used = good.sum(-1)
-        # Replicate over the K starts: M = N * K fits.
-        rep = lambda x: x.repeat_interleave(k, dim=0)  # noqa: E731
-        tips_m, axes_m, cps_m, mask_m = rep(tips), rep(axes), rep(cps), rep(good).to(dt)
-        p = starts.reshape(n * k, 3) * 1e3
-        s = rep(s_init).clamp(cfg["activity_min"] * self.s0, cfg["activity_max"] * self.s0)
-        h = cfg["fd_step_mm"]
+        s = s_init.clamp(cfg["activity_min"] * self.s0, cfg["activity_max"] * self.s0)
         prior_w = 0.0 if cfg["activity_prior_rel_sigma"] <= 0 else 1.0 / (cfg["activity_prior_rel_sigma"] * self.s0) ** 2
-        lam = torch.full((n * k,), cfg["lambda0"], dtype=dt, device=dev)
-        eye = torch.eye(4, dtype=dt, device=dev)
 
         def linearise(p_, s_):
-            a = self._evaluate(p_, tips_m, axes_m, h)
-            a0 = a[:, 0]
-            pred = s_.unsqueeze(-1) * a0 + self.background
-            err = (cps_m - pred) * mask_m
-            jac = torch.cat([(s_[:, None, None] * (a[:, 1:] - a0.unsqueeze(1)) / h).transpose(1, 2),
-                             a0.unsqueeze(-1)], -1) * mask_m.unsqueeze(-1)  # d pred / d (p, s)
-            return pred, err, jac
+            a0, jac_ = self._linearise(p_, s_, tips, axes, unit_axes)
+            pred_ = s_.unsqueeze(-1) * a0 + self.background
+            return pred_, (cps - pred_) * mask, jac_ * mask.unsqueeze(-1)
 
-        def cost(err, s_, w):
-            return (w * err * err).sum(-1) + prior_w * (s_ - self.s0) ** 2
+        def cost(err_, s_, w_):
+            return (w_ * err_ * err_).sum(-1) + prior_w * (s_ - self.s0) ** 2
 
+        # Of the K starts, keep the one with the lowest cost (one model evaluation per start).
+        p = starts[:, 0] * 1e3
+        if k > 1:
+            rates = self.unit_rates(tips, axes, starts)  # (N, K, H)
+            pred_k = s[:, None, None] * rates + self.background
+            err_k = (cps.unsqueeze(1) - pred_k) * mask.unsqueeze(1)
+            cost_k = (self._weights(pred_k) * err_k * err_k).sum(-1)
+            cost_k = torch.where(torch.isfinite(cost_k), cost_k, torch.full_like(cost_k, float("inf")))
+            p = starts[torch.arange(n, device=dev), cost_k.argmin(-1)] * 1e3
+        p_start = p.clone()
+        # Restarts: the start and copies moved by restart_radius_mm along fixed directions, all
+        # iterated at once (M = N R fits); the lowest final cost wins. They get the fit out of the
+        # shallow local minima that the cone's kink in f(alpha) leaves.
+        r = cfg["restarts"]
+        if r > 0:
+            dirs = RESTART_DIRECTIONS[:r].to(dtype=dt, device=dev) * cfg["restart_radius_mm"]
+            p = torch.cat([p.unsqueeze(1), p.unsqueeze(1) + dirs], 1).reshape(n * (r + 1), 3)
+            rep = lambda x: x.repeat_interleave(r + 1, dim=0)  # noqa: E731
+            tips, axes, unit_axes, cps, mask = rep(tips), rep(axes), rep(unit_axes), rep(cps), rep(mask)
+            s = rep(s)
+        lam = torch.full((p.shape[0],), cfg["lambda0"], dtype=dt, device=dev)
         pred, err, jac = linearise(p, s)
         w = self._weights(pred)
         cur = cost(err, s, w)
@@ -201,10 +248,10 @@ class AngleModule(object):
             lam = torch.where(better, lam / 3.0, lam * 3.0).clamp(1e-9, 1e9)
             w = self._weights(pred)
             cur = cost(err, s, w)
-        # Pick the best start per arm.
-        cur = torch.where(torch.isfinite(cur), cur, torch.full_like(cur, float("inf")))
-        best = cur.reshape(n, k).argmin(-1) + torch.arange(n, device=dev) * k
-        p, s, jac, w, cur = p[best], s[best], jac[best], w[best], cur[best]
+        if r > 0:
+            cur = torch.where(torch.isfinite(cur), cur, torch.full_like(cur, float("inf")))
+            best = cur.reshape(n, r + 1).argmin(-1) + torch.arange(n, device=dev) * (r + 1)
+            p, s, jac, w, cur = p[best], s[best], jac[best], w[best], cur[best]
         jw = jac * w.unsqueeze(-1)
         info = torch.matmul(jw.transpose(1, 2), jac)
         info[:, 3, 3] += prior_w
@@ -218,7 +265,7 @@ class AngleModule(object):
         source = p * 1e-3
         finite = torch.isfinite(source).all(-1) & torch.isfinite(sigma) & torch.isfinite(s)
         inf = torch.full_like(sigma, float("inf"))
-        fallback = starts[:, 0]
+        fallback = p_start * 1e-3
         source = torch.where((enough & finite).unsqueeze(-1), source, fallback)
         sigma = torch.where(enough & finite, sigma, inf)
         chi2 = torch.where(enough & finite, chi2, inf)

@@ -5,6 +5,9 @@ the CPS raw and Kalman-filtered) and returns the next joint setpoint and whether
 works on a batch of N arms: the batched simulator runs thousands, the robot node a batch of one,
 with the very same objects. Tensors are torch, float64 unless a controller says otherwise.
 
+Build one with ``dvrk_radioguide.modes.make_controller(mode, n, ...)``; the observation comes from
+``dvrk_radioguide.observation.ObservationBuilder`` on both the simulator and the robot side.
+
 One call of ``act`` is one control cycle (0.1 s at the robot node's 10 Hz): the setpoint it
 returns is streamed to the arm, and the next observation is taken when the cycle ends.
 """

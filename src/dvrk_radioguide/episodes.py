@@ -6,7 +6,8 @@ Read from ``config/episodes.yaml`` (strict; reasons in ``docs/episodes.md``):
 - its source sits at the nominal target (``target``: distance, angle off the probe axis and
   azimuth about it, in the start pose's probe frame) plus an isotropic normal offset of
   standard deviation sigma, redrawn while it is closer than ``min_start_distance_mm`` to the
-  start tip or unreachable (``reachable``);
+  start tip, less than ``min_depth_mm`` in front of its detector face (outside the phantom the
+  probe looks into) or unreachable (``reachable``);
 - episode ``i`` of a (seed, sigma) draws from its own seeded stream, so its target does not
   depend on how many episodes are drawn or on the mode evaluated;
 - ``noise_setting(name)`` gives the probe parameters and noise model of ``paper`` or ``poisson``;
@@ -39,8 +40,10 @@ SCHEMAS = {
         "joints": config.Field(list, [0.0, 0.0, 0.08, 0.0, 0.0, 0.0], "start joint configuration", length=6),
     },
     "target": {
-        "distance_mm": config.Field(float, 45.0, "nominal target: distance from the start tip (mm)", low=0.0, high=500.0),
-        "angle_deg": config.Field(float, 30.0, "nominal target: angle off the start probe axis (deg)", low=0.0, high=180.0),
+        "distance_mm": config.Field(float, 45.0, "nominal target: distance from the start tip (mm)",
+                                    low=0.0, high=500.0),
+        "angle_deg": config.Field(float, 30.0, "nominal target: angle off the start probe axis (deg)",
+                                  low=0.0, high=180.0),
         "azimuth_deg": config.Field(float, 90.0, "nominal target: azimuth about the axis from the probe x axis (deg)",
                                     low=-360.0, high=360.0),
     },
@@ -48,6 +51,8 @@ SCHEMAS = {
         "sigmas_mm": config.Field(list, [30.0, 50.0, 70.0], "standard deviations of the target offsets (mm)", low=0.0),
         "min_start_distance_mm": config.Field(float, 5.0, "redraw targets closer than this to the start tip (mm)",
                                               low=0.0),
+        "min_depth_mm": config.Field(float, 5.0, "redraw targets less than this far in front of the start "
+                                                 "tip's detector face, along the start axis (mm)", low=-1000.0),
         "margin_rad": config.Field(float, 0.05, "joint-limit margin of the revolute joints (rad)", low=0.0, high=0.5),
         "margin_m": config.Field(float, 0.005, "joint-limit margin of the insertion (m)", low=0.0, high=0.05),
         "max_draws": config.Field(int, 200, "draws per target before giving up", low=1, high=100000),
@@ -62,7 +67,7 @@ SCHEMAS = {
     "evaluation": {
         "runs": config.Field(int, 3200, "episodes per mode and spread", low=1),
         "seed": config.Field(int, 0, "seed of the targets and of the noise", low=0),
-        "batch_size": config.Field(int, 800, "environments stepped together", low=1),
+        "batch_size": config.Field(int, 64, "environments stepped together", low=1),
         "dtype": config.Field(str, "float64", "dtype of the evaluation", choices=("float64", "float32")),
     },
 }
@@ -106,6 +111,7 @@ class EpisodeSetup(object):
         spread = sections["spread"]
         self.sigmas_mm = tuple(spread["sigmas_mm"])
         self.min_start_distance_m = spread["min_start_distance_mm"] / 1000.0
+        self.min_depth_m = spread["min_depth_mm"] / 1000.0
         self.max_draws = spread["max_draws"]
         revolute = np.array([k == psm_model.REVOLUTE for k in psm_model.JOINT_TYPES])
         self.joint_margin = np.where(revolute, spread["margin_rad"], spread["margin_m"])
@@ -194,9 +200,13 @@ class EpisodeSetup(object):
         return (ok_any, q_found) if return_q else ok_any
 
     def acceptable(self, points):
-        """Reachable and at least ``min_start_distance_mm`` from the start tip."""
+        """Reachable, at least ``min_start_distance_mm`` from the start tip and in the phantom:
+        at least ``min_depth_mm`` in front of the start tip's detector face."""
         points = np.asarray(points, dtype=float)
-        far = np.linalg.norm(points - self.start_pose()[:3, 3], axis=1) >= self.min_start_distance_m
+        start = self.start_pose()
+        offset = points - start[:3, 3]
+        far = (np.linalg.norm(offset, axis=1) >= self.min_start_distance_m) \
+            & (offset.dot(start[:3, 2]) >= self.min_depth_m)
         out = np.zeros(len(points), dtype=bool)
         if far.any():
             out[far] = self.reachable(points[far])

@@ -60,7 +60,10 @@ END_DONE, END_FAULT, END_CAP, END_NOT_RUN = 0, 1, 2, -1
 
 Z_95 = 1.959963984540054
 
-#: What ``run_episodes`` returns: per-episode numpy arrays and the set-up it ran with.
+#: What ``run_episodes`` returns: per-episode numpy arrays (targets (runs, 3) m, success, the
+#: Phase I/II steps to the first hit, the declaration and the tip's distance then, why the
+#: episode ended, its steps by phase, the closest approach), the control cycles the pool ran
+#: and the wall time.
 EpisodeResults = collections.namedtuple(
     "EpisodeResults",
     "targets success hit_phase1 hit_phase2 declared declared_distance_mm end_reason steps "
@@ -100,7 +103,7 @@ def make_mode_controller(mode, n, kinematics, noise_setting, device, factory=Non
         return factory(mode, n, kinematics, noise_setting.params, noise_setting.noise, config=None,
                        device=str(device))
     except Exception as exc:  # the modes module decides what it raises for a mode it lacks
-        raise EvaluationError("mode %r is not available: %s: %s" % (mode, type(exc).__name__, exc))
+        raise EvaluationError("mode %r: its controller cannot be made: %s: %s" % (mode, type(exc).__name__, exc))
 
 
 def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, batch_size=None,
@@ -167,7 +170,8 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
         state["p1"] += (moving & (phase == PHASE_SCAN)).long()
         state["p2"] += (moving & (phase == PHASE_POLICY)).long()
         state["steps"] += moving.long()
-        new_hit = moving & ~info["fault"] & ~state["hit"] & (d <= radius) & (state["p2"] <= max_p2) & (state["p1"] <= max_p1)
+        in_time = (state["p2"] <= max_p2) & (state["p1"] <= max_p1)
+        new_hit = moving & ~info["fault"] & ~state["hit"] & (d <= radius) & in_time
         state["hit_p1"] = torch.where(new_hit, state["p1"], state["hit_p1"])
         state["hit_p2"] = torch.where(new_hit, state["p2"], state["hit_p2"])
         state["hit"] = state["hit"] | new_hit
@@ -376,7 +380,7 @@ def _seed(text):
 
 def build_parser(setup=None):
     ev = (setup.evaluation if setup is not None else
-          {"runs": 3200, "seed": 0, "batch_size": 800, "dtype": "float64"})
+          {"runs": 3200, "seed": 0, "batch_size": 64, "dtype": "float64"})
     sigmas = list(setup.sigmas_mm) if setup is not None else [30.0, 50.0, 70.0]
     parser = argparse.ArgumentParser(
         prog="evaluate.py",
@@ -399,7 +403,8 @@ def build_parser(setup=None):
     parser.add_argument("--batch-size", type=_positive_int, default=ev["batch_size"],
                         help="arms simulated together")
     parser.add_argument("--dtype", choices=("float64", "float32"), default=ev["dtype"])
-    parser.add_argument("--threads", type=_positive_int, default=2, help="torch CPU threads")
+    parser.add_argument("--threads", type=_positive_int, default=1,
+                        help="torch CPU threads (1: on a shared 2-core machine 2 threads were 5x slower)")
     parser.add_argument("--config", default=None, help="episodes config (default config/episodes.yaml)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser

@@ -5,10 +5,13 @@ way to the source, advancing after each round, until the stop rule declares the 
 (at a round's end, from the angle module's fit of everything seen so far) or the step cap is hit.
 
 The building blocks are shared so that a policy mode needs no change to the scanner:
-``PhaseOneController`` owns the scanner, the probe history, the angle module and the stop rule and
-runs Phase I with the paper's rule (``Scanner.act``); a ``hybrid`` mode subclasses it and acts
-with its policy once ``scanner.finished`` (feeding it ``estimate_all``), a ``drl`` mode with
-zero Phase I rounds. Register a mode (and its config section) with ``register_mode``.
+``PhaseOneController`` owns the scanner, the probe history, the angle module and the stop rule.
+A ``hybrid`` mode subclasses it: ``scanner.act(obs)`` runs Phase I with the paper's rule until
+``scanner.finished`` (``scanner.finish_step`` tells when); ``estimate_after_round`` gives the
+angle module's first estimate from Phase I's data; from then on the mode appends each observation
+to ``self.history`` itself, refits (``self.angle.fit_history``, warm-started from ``estimate``),
+feeds the estimate to its policy and applies ``self.stop_rule``. A ``drl`` mode does the same
+without Phase I. Register a mode (and its config section) with ``register_mode``.
 """
 import math
 import os
@@ -19,15 +22,19 @@ from .angle_module import ANGLE_MODULE_SCHEMA, AngleEstimate, AngleModule
 from .config import ConfigError, Field, load_config, package_file, validate_section
 from .controller import PHASE_DONE, PHASE_SCAN, Controller, Decision
 from .observation import ProbeHistory
-from .scanner import ACTION_CONTINUE, ACTION_HOLD, SCANNER_SCHEMA, Scanner, ScannerError, check_scanner_config
+from .scanner import (ACTION_BACKTRACK, ACTION_CONTINUE, ACTION_HOLD, ACTION_TURN, SCANNER_SCHEMA, Scanner,
+                      ScannerError, check_scanner_config)
 from .stop_rule import STOP_RULE_SCHEMA, StopRule
 
 DEFAULT_CONFIG = package_file("config", "controller.yaml")
 
 SCAN_SCHEMA = {
     "max_steps": Field(int, 600, "step cap: the arm is done after this many control steps", low=1, high=1000000),
-    "history_capacity": Field(int, 208, "probe samples per arm the angle module fits (the latest)", low=8, high=100000),
-    "warm_start": Field(bool, True, "also start each fit from the previous estimate", ),
+    "history_capacity": Field(int, 156, "probe samples per arm the angle module fits (the latest)", low=8, high=100000),
+    "warm_start": Field(bool, True, "also start each fit from the previous estimate"),
+    "turn_on_edge": Field(bool, True, "a peak on the grid's edge: reorient without advancing, same alpha"),
+    "backtrack_fraction": Field(float, 0.5, "a round's peak below this fraction of the best earlier round's: "
+                                "go back there and rescan from alpha0 (0: off)", low=0.0, high=1.0),
 }
 
 #: Config sections of config/controller.yaml, name -> schema (modes add theirs).
@@ -160,7 +167,14 @@ class PhaseOneController(Controller):
 
 
 class ScanController(PhaseOneController):
-    """The adaptive-scanning baseline: scan rounds until the stop rule fires or the step cap."""
+    """The adaptive-scanning baseline: scan rounds until the stop rule fires or the step cap.
+
+    Between rounds (all beyond the paper's Phase I, which fixes only the first rounds; each can be
+    turned off in section ``scan``): a peak on the grid's edge means the direction was not
+    bracketed, so the probe turns without advancing (``turn_on_edge``); a round whose blurred peak
+    fell below ``backtrack_fraction`` of the best earlier round's means the probe passed or lost
+    the source, so it returns to that round's peak pose and rescans from alpha0.
+    """
 
     mode = "scan"
 
@@ -172,13 +186,30 @@ class ScanController(PhaseOneController):
                                              scan["history_capacity"], rounds)
         self.max_steps = scan["max_steps"]
         self.warm_start = scan["warm_start"]
+        self.turn_on_edge = scan["turn_on_edge"]
+        self.backtrack_fraction = scan["backtrack_fraction"]
+
+    def round_policy(self, action):
+        """Actions for the arms at a round's end (before the stop rule, which overrides)."""
+        sc = self.scanner
+        if self.turn_on_edge:
+            action = torch.where(sc.last_on_edge, torch.full_like(action, ACTION_TURN), action)
+        if self.backtrack_fraction > 0:
+            lost = sc.last_peak_cps < self.backtrack_fraction * sc.prev_best_cps
+            action = torch.where(lost, torch.full_like(action, ACTION_BACKTRACK), action)
+        return action
 
     def act(self, obs):
         sc = self.scanner
         round_end = sc.observe(obs)
         action = torch.full((self.n,), ACTION_CONTINUE, dtype=torch.long, device=self.device)
         if bool(round_end.any()):
-            idx = torch.nonzero(round_end).flatten()
+            action = self.round_policy(action)
+        # Only arms whose round peak is bright enough for the stop rule are fitted (a dimmer
+        # one cannot be declared, so its fit would change nothing; their estimate is not refreshed).
+        bright = round_end & (sc.last_peak_cps >= self.stop_rule.cfg["min_cps"])
+        if bool(bright.any()):
+            idx = torch.nonzero(bright).flatten()
             tip = torch.as_tensor(obs.tip, dtype=self.dtype, device=self.device)[idx]
             est = self.estimate_after_round(idx, tip)
             found = self.stop_rule.decide(est, sc.last_peak_cps[idx])
@@ -187,7 +218,7 @@ class ScanController(PhaseOneController):
         q = sc.command(action)
         self.steps = self.steps + (~self.done).to(self.steps.dtype)
         capped = ~self.done & (self.steps >= self.max_steps)
-        sc.active &= ~capped
+        sc.stop(capped)
         self.done = self.done | capped | sc.finished
         phase = torch.where(self.done, torch.full_like(self.steps, PHASE_DONE), torch.full_like(self.steps, PHASE_SCAN))
         return Decision(q, self.done.clone(), self.localized.clone(), phase)

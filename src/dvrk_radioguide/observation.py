@@ -97,7 +97,7 @@ class ObservationBuilder(object):
         q, cps = self._inputs(q_measured, cps_raw)
         tip, axis = self.kinematics.probe_tip_axis(q)
         qd = (q - self._q) / self.dt
-        filtered = self.kalman.update(cps, check=False)
+        filtered = torch.as_tensor(self.kalman.update(cps, check=False), dtype=self.dtype, device=self.device)
         self._q = q
         obs = Observation(q, qd, tip, axis, cps, filtered, self._last.step + 1)
         self._last = obs

@@ -13,8 +13,8 @@ Geometry (documented choices):
 - The grid cell (i, j) has pitch = alpha u_i about the centre frame's x axis and yaw = alpha u_j
   about the y axis (u = linspace(-1, 1, G)): R = R_centre Rx(pitch) Ry(yaw); the tip stays where
   the round began. Row i is the pitch index, column j the yaw index.
-- All G^2 poses of a round are solved by one batched IK call when the round starts (seeded from
-  the round's centre joints). A pose whose IK fails is an invalid cell: the arm holds its last
+- All G^2 poses of a round are solved in one batched IK call on the step that starts the round
+  (``reset``, or the previous round's reorient step), seeded from the round's centre joints. A pose whose IK fails is an invalid cell: the arm holds its last
   setpoint for that step and the cell is left out of the blur and of the peak.
 - The reading of grid point k is the observation taken after the step that commanded it. Raw
   readings are the default (``grid_cps: raw``): the Kalman filter lags by more than a dozen
@@ -26,8 +26,15 @@ Geometry (documented choices):
   The kernel is thus truncated at the grid's border and renormalised (no padding values are
   invented, a flat grid stays flat, and a rise towards an edge keeps its peak on that edge).
   sigma = 0 disables the blur.
-- Peak: the valid cell with the highest blurred value; exact ties (within ``tie_tolerance`` of the
-  grid's spread) go to the cell nearest the grid centre, so a flat grid keeps the current axis.
+- Peak (``peak_rule: plateau``, default): the valid cells whose blurred value is within a
+  tolerance of the maximum tie (``tie_tolerance`` times the grid's spread, or ``tie_noise_sd``
+  noise sd of a blurred cell when a noise model is given); the peak is the tied cell nearest the
+  tied cells' centroid (then nearest the grid centre). Why: inside the probe's cone atan(2r/l)
+  (20.7 deg) the model's rate does not depend on the angle, so several cells read the same up to
+  noise and a strict argmax picks among them at random, up to 20 deg off; the middle of the
+  flat top is the source direction. ``argmax`` takes the tied cell nearest the grid centre.
+  Either way a flat grid keeps the current axis. The edge rule asks whether that peak cell lies
+  on the grid's border.
 - Advance: invert the probe model on axis at the blurred peak rate to get the distance a source
   of the believed activity would have to be at (``implied_distance_mm``), advance by
   ``advance_fraction`` of it, clipped to [advance_min_mm, advance_max_mm]. If the advanced pose
@@ -40,8 +47,11 @@ import torch
 from .config import Field
 from .observation import ProbeHistory
 
-#: What to do at the end of a round (``Scanner.command``'s ``round_action``).
-ACTION_CONTINUE, ACTION_FINISH, ACTION_HOLD = 0, 1, 2
+#: What to do at the end of a round (``Scanner.command``'s ``round_action``):
+#: CONTINUE reorient + advance, next round (alpha * gamma); FINISH reorient + advance, end;
+#: HOLD reorient only (tip held), end; TURN reorient only, next round with the same alpha;
+#: BACKTRACK return to the best round's peak pose, next round with alpha0.
+ACTION_CONTINUE, ACTION_FINISH, ACTION_HOLD, ACTION_TURN, ACTION_BACKTRACK = 0, 1, 2, 3, 4
 
 SCANNER_SCHEMA = {
     "grid_size": Field(int, 5, "points per side of the scanning grid (odd)", low=3, high=15),
@@ -209,6 +219,12 @@ class Scanner(object):
         self.last_distance_mm = z(n)    # implied on-axis source distance at the peak rate
         self.last_advance_mm = z(n)
         self.last_empty = zb(n)         # no valid cell
+        self.best_cps = torch.full((n,), -float("inf"), dtype=dt, device=dev)  # best blurred peak so far
+        self.prev_best_cps = self.best_cps.clone()  # the same before the last finished round
+        self.backtracks = zl(n)
+        self.finish_step = zl(n)       # the step at which Phase I ended (0: not yet)
+        self._best_pose = z(n, 4, 4)
+        self._best_q = z(n, 6)
         self._peak_pose = z(n, 4, 4)
         self._peak_q = z(n, 6)
         self._target_pose = z(n, 4, 4)
@@ -273,8 +289,10 @@ class Scanner(object):
         centre = self.kin.probe_pose(q)
         alpha = torch.full((idx.shape[0],), self.alpha0, dtype=self.dtype, device=self.device)
         self._solve_grid(idx, centre, q, alpha)
-        for name in ("rounds_done", "steps", "ik_failures", "advance_failures"):
+        for name in ("rounds_done", "steps", "ik_failures", "advance_failures", "backtracks", "finish_step"):
             getattr(self, name)[idx] = 0
+        self.best_cps[idx] = -float("inf")
+        self.prev_best_cps[idx] = -float("inf")
         self.ik_failures[idx] = (~self.grid_ok[idx]).sum(-1)
         self.active[idx] = True
         self.finished[idx] = False
@@ -301,8 +319,9 @@ class Scanner(object):
         has = active & (self.pending >= 0)
         cell = self.pending.clamp_min(0)
         rows = self._rows
-        self.grid_cps[rows, cell] = torch.where(has, reading, self.grid_cps[rows, cell])
-        self.grid_filled[rows, cell] = self.grid_filled[rows, cell] | has
+        fill = has & torch.isfinite(reading)  # a non-finite reading leaves the cell invalid
+        self.grid_cps[rows, cell] = torch.where(fill, reading, self.grid_cps[rows, cell])
+        self.grid_filled[rows, cell] = self.grid_filled[rows, cell] | fill
         self.pending = torch.where(has, torch.full_like(self.pending, -1), self.pending)
         round_end = active & (self.k >= self.g2)
         if bool(round_end.any()):
@@ -318,7 +337,8 @@ class Scanner(object):
         low = torch.where(valid, blurred, -neg).min(-1).values
         empty = ~valid.any(-1)
         spread = torch.where(empty, torch.zeros_like(top), top - low)
-        tol = self.cfg["tie_tolerance"] * spread
+        # (plus a few ulps, so that a flat grid's rounding differences tie too)
+        tol = self.cfg["tie_tolerance"] * spread + 1e-12 * top.abs().clamp_max(1e300)
         if self.noise is not None and self.cfg["tie_noise_sd"] > 0:
             sd = torch.sqrt(self.noise.variance(top.clamp_min(0.0)).clamp_min(0.0))
             tol = torch.maximum(tol, self.cfg["tie_noise_sd"] * self._blur_noise * sd)
@@ -359,6 +379,13 @@ class Scanner(object):
             self.rec_tip[ri, rr] = centre[slot_ok, :3, 3]
             self.rec_axis[ri, rr] = centre[slot_ok, :3, 2]
         self.rounds_done[idx] = r + 1
+        # the best round so far (highest blurred peak), for BACKTRACK
+        self.prev_best_cps[idx] = self.best_cps[idx]
+        better = ~empty & (peak_cps > self.best_cps[idx])
+        bi = idx[better]
+        self.best_cps[bi] = peak_cps[better]
+        self._best_pose[bi] = peak_pose[better]
+        self._best_q[bi] = peak_q[better]
         self.last_peak_cell[idx] = peak
         self.last_on_edge[idx] = self._edge[peak] & ~empty
         self.last_peak_cps[idx] = peak_cps
@@ -385,7 +412,9 @@ class Scanner(object):
         Arms on the grid get their next grid point (or hold, for an invalid cell). Arms at a
         round's end act on ``round_action`` (N,) long (default ``phase1_action``):
         ``ACTION_CONTINUE`` reorient + advance and start the next round, ``ACTION_FINISH``
-        reorient + advance and end Phase I, ``ACTION_HOLD`` reorient only (tip held) and end.
+        reorient + advance and end Phase I, ``ACTION_HOLD`` reorient only (tip held) and end,
+        ``ACTION_TURN`` reorient only and start the next round with the same alpha,
+        ``ACTION_BACKTRACK`` go back to the best round's peak pose and restart with alpha0.
         Inactive arms hold their last setpoint.
         """
         active = self.active
@@ -409,16 +438,21 @@ class Scanner(object):
         self.steps = self.steps + self.started.to(self.steps.dtype)
         return setpoint
 
+    def stop(self, mask):
+        """End scanning for the arms in ``mask`` now (they hold their last setpoint; not
+        ``finished``: Phase I did not complete)."""
+        self.active &= ~self._mask(mask)
+
     def act(self, obs):
         """Phase I on its own: ``observe`` then ``command`` with the paper's rule."""
         self.observe(obs)
         return self.command()
 
     def _end_round(self, idx, action):
-        hold = action == ACTION_HOLD
         q = self._peak_q[idx].clone()
         centre_pose = self._peak_pose[idx].clone()
-        go = torch.nonzero(~hold).flatten()
+        advance = (action == ACTION_CONTINUE) | (action == ACTION_FINISH)
+        go = torch.nonzero(advance).flatten()
         if go.numel():
             gi = idx[go]
             q_adv, ok = self.kin.ik_probe(self._target_pose[gi], self._peak_q[gi],
@@ -427,14 +461,25 @@ class Scanner(object):
             centre_pose[go] = torch.where(ok[:, None, None], self._target_pose[gi], centre_pose[go])
             self.advance_failures[gi] += (~ok).to(self.advance_failures.dtype)
             self.last_advance_mm[gi] = torch.where(ok, self.last_advance_mm[gi], torch.zeros_like(self.last_advance_mm[gi]))
-        cont = action == ACTION_CONTINUE
+        self.last_advance_mm[idx] = torch.where(advance, self.last_advance_mm[idx], torch.zeros_like(self.last_advance_mm[idx]))
+        back = action == ACTION_BACKTRACK
+        if bool(back.any()):
+            bi = torch.nonzero(back).flatten()
+            q[bi] = self._best_q[idx[bi]]
+            centre_pose[bi] = self._best_pose[idx[bi]]
+            self.backtracks[idx[bi]] += 1
+        cont = (action == ACTION_CONTINUE) | (action == ACTION_TURN) | back
         stop = idx[~cont]
         self.active[stop] = False
         self.finished[stop] = True
         self.k[stop] = self.g2
+        self.finish_step[stop] = self.steps[stop] + 1
         ci = torch.nonzero(cont).flatten()
         if ci.numel():
-            alpha = (self.alpha[idx[ci]] * self.cfg["gamma"]).clamp_min(min(self.alpha_min, self.alpha0))
+            alpha = self.alpha[idx[ci]]
+            shrink = action[ci] == ACTION_CONTINUE
+            alpha = torch.where(shrink, (alpha * self.cfg["gamma"]).clamp_min(min(self.alpha_min, self.alpha0)), alpha)
+            alpha = torch.where(back[ci], torch.full_like(alpha, self.alpha0), alpha)
             self._solve_grid(idx[ci], centre_pose[ci], q[ci], alpha)
         return q
 
