@@ -25,14 +25,17 @@ probe_model:
 noise:
   # none | paper | poisson.
   # paper: the paper's "simulated background noise", a Gaussian of sigma_abs cps plus
-  #   sigma_rel times the rate, clipped at 0. Its size is our guess (the paper gives none); it is
-  #   far below counting statistics (at 1 cps: sd 0.054 cps, against 3.2 cps for Poisson at
-  #   0.1 s dwell) and is what reproducing the paper's 30-70 mm starts needs. Default here so the
-  #   demo reproduces the paper; realistic runs use poisson and say so.
+  #   sigma_rel times the rate, clipped at 0. Its size is our choice (the paper gives none): the
+  #   paper's 50-70 mm results need a noise far below counting statistics (at 1 cps: sd 0.022 cps
+  #   here, against 3.2 cps for Poisson at 0.1 s dwell). Measured with the scan baseline, 256 runs
+  #   per spread (scripts/evaluate.py --mode scan --runs 256 --sigma-abs S): S = 0.05 cps gave
+  #   0.90 / 0.67 / 0.45 success at 30 / 50 / 70 mm, S = 0.01 cps 0.996 / 0.945 / 0.895 (the
+  #   paper: 0.97 / 0.96 / 0.94). Default here so the demo reproduces the paper's setting;
+  #   realistic runs use poisson and say so.
   # poisson: counts ~ Poisson(rate * dwell_s), reading = counts / dwell_s.
   kind: paper
   dwell_s: 0.1        # one reading per 10 Hz control step
-  sigma_abs: 0.05     # cps (paper noise)
+  sigma_abs: 0.01     # cps (paper noise)
   sigma_rel: 0.02     # fraction of the rate (paper noise)
 
 kalman:

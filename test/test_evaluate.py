@@ -49,11 +49,16 @@ def test_targets_follow_the_spread_statistically(setup):
     # 2000 draws: the standard error of a per-axis standard deviation is sigma / sqrt(4000),
     # 1.6 % of sigma, so 5 % is about 3 standard errors; the mean's is sigma / sqrt(2000),
     # 0.67 mm at 30 mm, so 3 mm is about 4.5 standard errors.
+    # The rejection of targets behind the detector face (min_depth_mm) truncates the spread along
+    # the start axis (-z at the start pose), so the across-axis components (x, y) carry it whole.
     sigma, n = 30.0, 2000
     targets, draws = setup.draw_targets(sigma, n, seed=11, return_draws=True)
     offsets_mm = (targets - setup.nominal_target()) * 1000.0
-    assert np.all(np.abs(offsets_mm.std(axis=0) / sigma - 1.0) < 0.05)
-    assert np.all(np.abs(offsets_mm.mean(axis=0)) < 3.0)
+    assert np.all(np.abs(offsets_mm[:, :2].std(axis=0) / sigma - 1.0) < 0.05)
+    assert np.all(np.abs(offsets_mm[:, :2].mean(axis=0)) < 3.0)
+    pose = setup.start_pose()
+    depth_mm = (targets - pose[:3, 3]).dot(pose[:3, 2]) * 1000.0
+    assert depth_mm.min() >= setup.sections["spread"]["min_depth_mm"]
     # The offsets come from the documented per-episode streams.
     for i in (0, 17, 1999):
         rng = np.random.default_rng([11, 30000, i])

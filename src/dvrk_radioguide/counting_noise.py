@@ -23,7 +23,7 @@ KINDS = ("none", "paper", "poisson")
 NOISE_SCHEMA = {
     "kind": Field(str, "paper", "noise model: none, paper (simulated background noise) or poisson", choices=KINDS),
     "dwell_s": Field(float, 0.1, "counting time per reading in s (poisson)", low=1e-6, high=3600.0),
-    "sigma_abs": Field(float, 0.05, "absolute Gaussian noise in cps (paper)", low=0.0),
+    "sigma_abs": Field(float, 0.01, "absolute Gaussian noise in cps (paper)", low=0.0),
     "sigma_rel": Field(float, 0.02, "relative Gaussian noise, fraction of the rate (paper)", low=0.0, high=10.0),
 }
 
@@ -35,7 +35,7 @@ class NoiseModelError(ValueError):
 class NoiseModel(object):
     """A probe reading's noise; ``sample(rate, generator)`` returns ``(cps, counts)``."""
 
-    def __init__(self, kind, dwell_s=0.1, sigma_abs=0.05, sigma_rel=0.02):
+    def __init__(self, kind, dwell_s=0.1, sigma_abs=0.01, sigma_rel=0.02):
         if kind not in KINDS:
             raise NoiseModelError("noise kind %r is not one of %s" % (kind, list(KINDS)))
         for name, value, low_ok in (("dwell_s", dwell_s, False), ("sigma_abs", sigma_abs, True),

@@ -257,8 +257,10 @@ class EpisodeSetup(object):
         return sampler
 
     # -- noise ----------------------------------------------------------------------------
-    def noise_setting(self, name, activity_scale=None, background_scale=None, dwell_s=None):
-        """The named noise setting (``paper`` or ``poisson``), with optional overrides."""
+    def noise_setting(self, name, activity_scale=None, background_scale=None, dwell_s=None,
+                      sigma_abs=None, sigma_rel=None):
+        """The named noise setting (``paper`` or ``poisson``), with optional overrides
+        (``sigma_abs``/``sigma_rel``: the paper-like Gaussian's size, default config/probe.yaml)."""
         if name not in NOISE_NAMES:
             raise EpisodeError("noise setting %r is not one of %s" % (name, list(NOISE_NAMES)))
         section = dict(self.sections["noise_" + name])
@@ -267,7 +269,9 @@ class EpisodeSetup(object):
             if value is not None:
                 section[key] = _NOISE_SECTION[key].check("--%s" % key.replace("_", "-"), value)
         base = NoiseModel.from_config()
-        noise = NoiseModel(name, dwell_s=section["dwell_s"], sigma_abs=base.sigma_abs, sigma_rel=base.sigma_rel)
+        noise = NoiseModel(name, dwell_s=section["dwell_s"],
+                           sigma_abs=base.sigma_abs if sigma_abs is None else sigma_abs,
+                           sigma_rel=base.sigma_rel if sigma_rel is None else sigma_rel)
         params = ProbeParams.from_config().replace(activity_scale=section["activity_scale"],
                                                    background_scale=section["background_scale"])
         return NoiseSetting(name, params, noise, section["activity_scale"], section["background_scale"],

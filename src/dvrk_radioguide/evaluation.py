@@ -254,10 +254,11 @@ def score(results, mode, sigma_mm, radius_mm=5.0):
 
 
 def evaluate(mode, sigma_mm, runs, seed=0, noise="paper", activity_scale=None, background_scale=None,
-             dwell_s=None, setup=None, batch_size=None, device="cpu", dtype=None, progress=None, factory=None):
+             dwell_s=None, setup=None, batch_size=None, device="cpu", dtype=None, progress=None, factory=None,
+             sigma_abs=None, sigma_rel=None):
     """One result row (dict) of the tables: ``run_episodes`` + ``score`` + the set-up stated."""
     setup = episodes_mod.EpisodeSetup.from_config() if setup is None else setup
-    setting = setup.noise_setting(noise, activity_scale, background_scale, dwell_s)
+    setting = setup.noise_setting(noise, activity_scale, background_scale, dwell_s, sigma_abs, sigma_rel)
     dtype = setup.evaluation["dtype"] if dtype is None else dtype
     batch = setup.evaluation["batch_size"] if batch_size is None else batch_size
     results = run_episodes(mode, sigma_mm, runs, seed, setting, setup, batch, device, dtype, progress, factory)
@@ -266,6 +267,8 @@ def evaluate(mode, sigma_mm, runs, seed=0, noise="paper", activity_scale=None, b
         "noise": noise, "noise_description": setting.noise.describe(),
         "activity_scale": setting.activity_scale, "background_scale": setting.background_scale,
         "dwell_s": setting.dwell_s, "r_mm": setting.params.r_mm, "seed": seed,
+        "sigma_abs": setting.noise.sigma_abs if noise == "paper" else None,
+        "sigma_rel": setting.noise.sigma_rel if noise == "paper" else None,
         "radius_mm": setup.radius_mm, "max_phase1_steps": setup.max_phase1_steps,
         "max_phase2_steps": setup.max_phase2_steps, "batch_size": min(int(batch), runs),
         "dtype": str(resolve_dtype(dtype)).replace("torch.", ""), "device": str(device),
@@ -398,6 +401,10 @@ def build_parser(setup=None):
     parser.add_argument("--background-scale", type=_number(0.0, False, "--background-scale"), default=None)
     parser.add_argument("--dwell-s", type=_number(0.0, True, "--dwell-s"), default=None,
                         help="counting time per reading (s)")
+    parser.add_argument("--sigma-abs", type=_number(0.0, False, "--sigma-abs"), default=None,
+                        help="paper noise: absolute Gaussian sd in cps (default config/probe.yaml)")
+    parser.add_argument("--sigma-rel", type=_number(0.0, False, "--sigma-rel"), default=None,
+                        help="paper noise: relative Gaussian sd, fraction of the rate")
     parser.add_argument("--out", default=os.path.join("results", "evaluation"), help="output directory")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--batch-size", type=_positive_int, default=ev["batch_size"],
@@ -426,7 +433,8 @@ def main(argv=None, print_fn=print):
     torch.set_num_threads(args.threads)
     try:
         device = resolve_device(args.device)
-        setting = setup.noise_setting(args.noise, args.activity_scale, args.background_scale, args.dwell_s)
+        setting = setup.noise_setting(args.noise, args.activity_scale, args.background_scale, args.dwell_s,
+                                      args.sigma_abs, args.sigma_rel)
     except (SimulatorError, ValueError) as exc:
         parser.error(str(exc))
     modes = list(dict.fromkeys(args.mode))
@@ -451,7 +459,8 @@ def main(argv=None, print_fn=print):
                     bar.set_description("%s sigma=%g mm" % (mode, sigma))
                 row, res = evaluate(mode, sigma, args.runs, args.seed, args.noise, args.activity_scale,
                                     args.background_scale, args.dwell_s, setup, args.batch_size, device,
-                                    args.dtype, progress=bar.update if bar is not None else None)
+                                    args.dtype, progress=bar.update if bar is not None else None,
+                                    sigma_abs=args.sigma_abs, sigma_rel=args.sigma_rel)
                 rows.append(row)
                 per_episode[(mode, sigma)] = res
     finally:
