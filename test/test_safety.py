@@ -1,0 +1,114 @@
+"""The safety envelope never emits a command that breaks it, whatever the controller asks."""
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dvrk_radioguide import psm_model
+from dvrk_radioguide.kinematics import PsmKinematics
+from dvrk_radioguide.safety import SafetyEnvelope
+
+START = np.array([0.0, 0.0, 0.08, 0.0, 0.0, 0.0])
+KIN = PsmKinematics.from_config()
+
+
+def make_envelope(**section):
+    env = SafetyEnvelope(KIN, section or None, control_period_s=0.1)
+    env.set_box(*KIN.probe_tip_axis(START))
+    return env
+
+
+ENV = make_envelope()
+any_float = st.floats(allow_nan=True, allow_infinity=True, width=64)
+joint_offsets = st.lists(st.floats(-0.4, 0.4), min_size=6, max_size=6)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(offset=joint_offsets, command=st.lists(any_float, min_size=6, max_size=6))
+def test_nothing_emitted_breaks_the_envelope(offset, command):
+    q_current = np.clip(START + np.asarray(offset) * [1, 1, 0.1, 1, 1, 1], ENV.lower, ENV.upper)
+    q_out, verdict = ENV.filter(q_current, command)
+    if q_out is None:
+        assert verdict.status == "refused" and verdict.reason
+        return
+    assert verdict.status in ("ok", "clipped")
+    assert ENV.acceptable(q_current, q_out)
+
+
+@settings(max_examples=200, deadline=None)
+@given(state=st.lists(any_float, min_size=6, max_size=6), command=st.lists(any_float, min_size=6, max_size=6))
+def test_arbitrary_states_are_refused_or_safe(state, command):
+    q_out, verdict = ENV.filter(state, command)
+    if q_out is not None:
+        assert ENV.acceptable(np.asarray(state, dtype=float), q_out)
+    else:
+        assert verdict.status == "refused"
+
+
+@pytest.mark.parametrize("bad", [[np.nan] * 6, [0.0] * 5, [np.inf, 0, 0.08, 0, 0, 0]])
+def test_non_finite_or_short_commands_are_refused(bad):
+    q_out, verdict = ENV.filter(START, bad)
+    assert q_out is None and verdict.status == "refused" and "command" in verdict.reason
+
+
+def test_small_command_passes_unchanged():
+    command = START + [0.01, -0.01, 0.002, 0.05, 0.02, -0.02]
+    q_out, verdict = ENV.filter(START, command)
+    assert verdict.status == "ok"
+    assert np.array_equal(q_out, command)
+
+
+def test_large_step_is_clipped_per_joint_and_keeps_its_sign():
+    command = START + [1.0, -1.0, 0.1, 0.0, 0.0, 0.0]
+    q_out, verdict = ENV.filter(START, command)
+    assert verdict.status == "clipped"
+    step = q_out - START
+    assert np.all(np.abs(step) <= ENV.max_step + 1e-12)
+    assert step[0] > 0 and step[1] < 0 and step[2] > 0
+
+
+def test_tip_speed_limit_shortens_the_step():
+    env = make_envelope(max_tip_speed_m_s=0.01)  # 1 mm per 0.1 s cycle
+    command = START + [0.05, 0.0, 0.0, 0.0, 0.0, 0.0]
+    q_out, verdict = env.filter(START, command)
+    assert verdict.status == "clipped" and "shortened" in verdict.reason
+    moved = np.linalg.norm(KIN.probe_tip_axis(q_out)[0] - KIN.probe_tip_axis(START)[0])
+    assert moved <= 0.001 + 1e-9
+    # Shortened along the command's own direction.
+    direction = (q_out - START) / np.linalg.norm(q_out - START)
+    assert np.allclose(direction, [1, 0, 0, 0, 0, 0])
+
+
+def test_box_stops_the_tip_at_its_wall():
+    env = make_envelope(box_below_m=0.01, max_joint_step=[0.2, 0.2, 0.05, 1.6, 1.6, 1.6], max_tip_speed_m_s=1.0)
+    q = START.copy()
+    for _ in range(10):  # push down the shaft: the tip must stop within 10 mm below the start
+        q_out, verdict = env.filter(q, q + [0, 0, 0.01, 0, 0, 0])
+        if q_out is None:
+            break
+        q = q_out
+    tip0 = KIN.probe_tip_axis(START)[0]
+    assert (KIN.probe_tip_axis(q)[0] - tip0)[2] >= -0.01 - 1e-7
+
+
+def test_joint_limit_margin_is_respected():
+    q_out, _ = ENV.filter(START, START + [0, 0, -1.0, 0, 0, 0])
+    assert q_out[2] >= psm_model.JOINT_LOWER[2] + ENV.cfg["joint_margin_m"] - 1e-12
+    assert np.all(q_out >= ENV.lower) and np.all(q_out <= ENV.upper)
+
+
+def test_arm_outside_the_margin_or_box_is_refused():
+    at_limit = START.copy()
+    at_limit[0] = psm_model.JOINT_UPPER[0]
+    assert ENV.filter(at_limit, START)[0] is None
+    env = make_envelope(box_side_m=0.001)
+    far = START + [0.2, 0, 0, 0, 0, 0]
+    q_out, verdict = env.filter(far, far)
+    assert q_out is None and "box" in verdict.reason
+
+
+def test_unknown_config_key_is_an_error():
+    from dvrk_radioguide.config import ConfigError
+
+    with pytest.raises(ConfigError, match="max_tip_sped"):
+        SafetyEnvelope(KIN, {"max_tip_sped": 0.1})
