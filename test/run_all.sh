@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # `make test`: pytest for the pure core and the scripts, then every rostest. Exits non-zero
 # when anything fails; the last line counts all tests: `total: N passed, N failed`.
-set -u
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck disable=SC1091
-source "$ROOT/build/catkin_ws/devel/setup.bash"
+source "$ROOT/build/catkin_ws/devel/setup.bash"   # before set -u: ROS's profile scripts need unset vars
+set -u
 export ROS_HOSTNAME=localhost DVRK_RADIOGUIDE_REQUIRE_ROS=1
 unset ROS_IP
 cd "$ROOT"
