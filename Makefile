@@ -23,7 +23,7 @@ APT_PACKAGES := python3-rospy python3-rostest python3-roslaunch python3-rosmaste
 
 # Everything that is the package, linked one by one into the workspace (not the checkout as a
 # whole: the workspace lives inside it, and rosrun would then find every script twice).
-PKG_ITEMS := package.xml CMakeLists.txt setup.py src scripts launch config urdf msg test env-hooks docs
+PKG_ITEMS := package.xml CMakeLists.txt setup.py src scripts launch config urdf msg test env-hooks docs policies
 
 .PHONY: help setup apt venv workspace test pytest rostest demo bench clean
 
@@ -74,9 +74,12 @@ pytest: workspace
 rostest: workspace
 	@source $(SETUP) && python3 $(ROOT)/test/run_rostests.py
 
+# The localisation node on the mock PSM, headless with auto_confirm; prints the run's summary and
+# record folder and exits 0 only when the run localised the source (roslaunch's status does not
+# carry the node's: scripts/run_demo.py reads the record's summary.json).
 demo: workspace
 	@source $(SETUP) && export ROS_HOSTNAME=localhost ROS_MASTER_URI=$${ROS_MASTER_URI:-http://localhost:11311} && \
-	  roslaunch dvrk_radioguide demo.launch $(ARGS)
+	  python3 $(ROOT)/scripts/run_demo.py $(ARGS)
 
 bench: workspace
 	@source $(SETUP) && python3 $(ROOT)/scripts/benchmark_foundation.py

@@ -82,3 +82,34 @@ scan:
   # 76 % to 81 % success, no false self-stop; the misses are sources > 75 deg off the start axis
   # or > 90 mm away, where the 0.1 s readings hold no usable signal.
   backtrack_fraction: 0.5
+
+hybrid:
+  # Phase I scanning (section scanner, the paper's rule), then the PPO policy (docs/policy.md).
+  policy_path: policies/hybrid_ppo.pt   # relative to the package root
+  history_capacity: 156   # the refits use the latest 156 samples (Phase I's 52 and more)
+  # Phase II refits of the estimate: warm-started from the last one, every refit_every steps,
+  # refit_iterations LM iterations and refit_restarts extra starts (scripts/benchmark_policy.py
+  # measures their cost at batch 1). The stop rule is applied after each refit.
+  refit_every: 2
+  refit_iterations: 10
+  refit_restarts: 2
+  max_phase2_steps: 150   # the paper's 150 steps after Phase I
+  # Settle (not learned; off in training): once the estimate is within settle_distance_mm and
+  # its sigma_mm <= settle_sigma_mm, step straight to 2 mm short of it with the axis on it, so the
+  # stop rule can declare (the policy alone tends to pass the source: on 128 runs at 70 mm it
+  # reached 5 mm in 93 % but declared in 7 %). 0: off.
+  settle_distance_mm: 10.0
+  settle_sigma_mm: 1.5
+
+drl:
+  # The PPO policy alone from the start pose (no scanning). Its first estimate is a guess
+  # init_distance_mm along the probe axis, refitted from the history as it grows.
+  policy_path: policies/hybrid_ppo.pt
+  history_capacity: 156
+  refit_every: 2
+  refit_iterations: 10
+  refit_restarts: 2
+  max_phase2_steps: 150
+  settle_distance_mm: 10.0
+  settle_sigma_mm: 1.5
+  init_distance_mm: 50.0

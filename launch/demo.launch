@@ -1,9 +1,43 @@
-<!-- `make demo`. Until the localisation node exists, the demo is the robot bench: the mock PSM,
-     the simulated probe and a scripted approach that prints the CPS (bench.launch). -->
+<!-- `make demo`: the localisation node against the mock PSM and the simulated gamma probe.
+     Ends when the node ends (required). The node's record folder (summary.json, run.bag,
+     report.png) goes under record_dir.
+     roslaunch dvrk_radioguide demo.launch target:="0.02 0.01 -0.225" mode:=scan auto_confirm:=true
+     Arguments: target (x y z, m, PSM1 base frame), mode (hybrid|scan|drl; empty: the node's
+     default), auto_confirm (answer every prompt yes: only on the mock), rate (decisions, Hz),
+     rviz (open config/radioguide.rviz), record_dir, noise, sim_time + speed (simulated time,
+     `speed` x real time), max_steps (0: the evaluation's caps), probe_rate (simulated probe
+     readings per second, default: rate). -->
 <launch>
   <arg name="arm" default="PSM1"/>
   <arg name="target" default="0.02 0.01 -0.225"/>
+  <arg name="mode" default=""/>
+  <arg name="auto_confirm" default="false"/>
+  <arg name="rate" default="10.0"/>
+  <arg name="rviz" default="false"/>
+  <arg name="record_dir" default="$(env HOME)/.ros/dvrk_radioguide/runs"/>
   <arg name="noise" default="paper"/>
-  <arg name="speed" default="0.01"/>
-  <include file="$(find dvrk_radioguide)/launch/bench.launch" pass_all_args="true"/>
+  <arg name="sim_time" default="false"/>
+  <arg name="speed" default="1.0"/>
+  <arg name="max_steps" default="0"/>
+  <arg name="retract_mm" default="20.0"/>
+  <arg name="probe_rate" default="$(arg rate)"/>
+  <include file="$(find dvrk_radioguide)/launch/sim_stack.launch">
+    <arg name="arm" value="$(arg arm)"/>
+    <arg name="target" value="$(arg target)"/>
+    <arg name="noise" value="$(arg noise)"/>
+    <arg name="sim_time" value="$(arg sim_time)"/>
+    <arg name="speed" value="$(arg speed)"/>
+    <arg name="probe_rate" value="$(arg probe_rate)"/>
+  </include>
+  <node pkg="dvrk_radioguide" type="hybrid_localize.py" name="hybrid_localize" output="screen" required="true">
+    <param name="arm" value="$(arg arm)"/>
+    <param if="$(eval mode != '')" name="mode" value="$(arg mode)"/>
+    <param name="auto_confirm" value="$(arg auto_confirm)"/>
+    <param name="rate" value="$(arg rate)"/>
+    <param name="record_dir" value="$(arg record_dir)"/>
+    <param name="noise" value="$(arg noise)"/>
+    <param name="max_steps" value="$(arg max_steps)"/>
+    <param name="retract_mm" value="$(arg retract_mm)"/>
+  </node>
+  <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(find dvrk_radioguide)/config/radioguide.rviz"/>
 </launch>

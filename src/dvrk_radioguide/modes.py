@@ -230,13 +230,13 @@ def _same_device(a, b):
     return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
 
 
-_LATER = {"drl": "the PPO policy alone", "hybrid": "Phase I scan, then the PPO policy"}
+_LATER = {}
 
 
 def make_controller(mode, n, kinematics, probe_params, noise, config=None, device="cpu"):
     """A ``Controller`` for ``n`` arms.
 
-    mode: a registered mode name ('scan'). kinematics: ``BatchedPsmKinematics`` (its dtype is
+    mode: a registered mode name ('scan', 'hybrid', 'drl'). kinematics: ``BatchedPsmKinematics`` (its dtype is
     used; its device must be ``device``). probe_params: the believed ``ProbeParams``. noise: the
     ``NoiseModel`` that weights readings in the angle module. config: None (config/controller.yaml),
     a path, or a dict of sections.
@@ -250,3 +250,10 @@ def make_controller(mode, n, kinematics, probe_params, noise, config=None, devic
         raise ControllerError("device %s differs from the kinematics' device %s" % (device, kinematics.device))
     cfg = controller_config(config)
     return MODES[mode](n, kinematics, probe_params, noise, cfg)
+
+
+# The policy modes live in policy_modes.py (they build on PhaseOneController above).
+from .policy_modes import DRL_SCHEMA, HYBRID_SCHEMA, DrlController, HybridController  # noqa: E402
+
+register_mode("hybrid", HybridController, HYBRID_SCHEMA)
+register_mode("drl", DrlController, DRL_SCHEMA)

@@ -67,9 +67,11 @@ class MoveHandle(object):
 class ArmClient(object):
     """One arm (``PSM1``...) of a dVRK 2.2 console, or of the mock PSM."""
 
-    def __init__(self, arm="PSM1", expected_interval=0.01):
+    def __init__(self, arm="PSM1", expected_interval=0.01, on_command=None, cartesian=True):
         self.arm = arm.strip("/")
         self.expected_interval = expected_interval
+        #: Called as ``on_command(topic, msg)`` after each command is published (e.g. to record it).
+        self.on_command = on_command
         self._lock = threading.Condition()
         self._latest = {}
         # (arrival index, state, is_homed, is_busy) of every operating_state message
@@ -85,11 +87,15 @@ class ArmClient(object):
             rospy.Subscriber(ns + "operating_state", OperatingState, self._on_state, queue_size=50),
             rospy.Subscriber(ns + "measured_js", JointState, self._keep("measured_js"), queue_size=5),
             rospy.Subscriber(ns + "setpoint_js", JointState, self._keep("setpoint_js"), queue_size=5),
-            rospy.Subscriber(ns + "measured_cp", PoseStamped, self._keep("measured_cp"), queue_size=5),
-            rospy.Subscriber(ns + "local/measured_cp", PoseStamped, self._keep("local/measured_cp"), queue_size=5),
             rospy.Subscriber(ns + "warning", String, self._on_text(self.warnings), queue_size=50),
             rospy.Subscriber(ns + "error", String, self._on_text(self.errors), queue_size=50),
         ]
+        if cartesian:  # ``cartesian=False`` saves two 100 Hz subscriptions for a joint-space client
+            self._subs += [
+                rospy.Subscriber(ns + "measured_cp", PoseStamped, self._keep("measured_cp"), queue_size=5),
+                rospy.Subscriber(ns + "local/measured_cp", PoseStamped, self._keep("local/measured_cp"),
+                                 queue_size=5),
+            ]
 
     # -- callbacks -------------------------------------------------------------------------
     def _keep(self, name):
@@ -179,6 +185,7 @@ class ArmClient(object):
         msg.header.stamp = rospy.get_rostime()
         msg.string = name
         self._pub_state.publish(msg)
+        self._sent("state_command", msg)
         return generation
 
     def state_command(self, name):
@@ -236,12 +243,20 @@ class ArmClient(object):
         q = self._check_q(q)
         with self._lock:
             generation = self._state_count
-        self._pub_move.publish(self._joint_state(q))
+        msg = self._joint_state(q)
+        self._pub_move.publish(msg)
+        self._sent("move_jp", msg)
         return MoveHandle(self, generation)
 
     def servo_jp(self, q):
         """Send a direct joint setpoint (it must be reachable within one servo tick)."""
-        self._pub_servo.publish(self._joint_state(self._check_q(q)))
+        msg = self._joint_state(self._check_q(q))
+        self._pub_servo.publish(msg)
+        self._sent("servo_jp", msg)
+
+    def _sent(self, name, msg):
+        if self.on_command is not None:
+            self.on_command("/%s/%s" % (self.arm, name), msg)
 
     def _wait_busy_then_idle(self, generation, timeout):
         def arrived():

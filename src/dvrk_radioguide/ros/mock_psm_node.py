@@ -9,7 +9,10 @@ never computed here.
 Parameters (private): ``arm`` (PSM1), ``rate`` (100 Hz), ``config`` (config/mock_psm.yaml),
 ``initial_jp`` (6 values, default all 0: insertion retracted), ``base_xyz``/``base_rpy`` (the
 ``<arm>_base`` to RCM transform, default identity), ``joint_names`` (``2.2`` or ``2.3``),
-``duplicate_state_messages`` (true: each operating_state change is sent twice, as the real
+``catch_up`` (default: the value of ``/use_sim_time``: step the joint model once per 1/rate
+of ROS time even when the loop woke late, so that on a fast simulated clock the arm still
+moves at its simulated speed; a stamped ``servo_jp`` then takes effect at the tick of its stamp,
+so a stall of this process does not turn a stream of setpoints into one jump), ``duplicate_state_messages`` (true: each operating_state change is sent twice, as the real
 console does), ``homing_busy_toggle`` (true: busy goes true/false/true as homing starts, as
 observed on the real console). Fault injection (all disabled by default, times in seconds after
 start on the node's clock, start being the stamp of the latched start-up operating_state):
@@ -91,6 +94,9 @@ class MockPsmNode(object):
         self.noise_std = float(fault.get("joint_noise_std", 0.0))
         self.nan_at = float(fault.get("nan_at", -1.0))
         self.rng = np.random.default_rng(int(rospy.get_param("~seed", 0)))
+        self.catch_up = bool(rospy.get_param("~catch_up", rospy.get_param("/use_sim_time", False)))
+        self._pending_servo = []   # (stamp, q) of servo_jp not yet due (catch_up only)
+        self._model_time = -1.0
 
         self.lock = threading.Lock()
         self.mock = MockPsm(self.arm, ServoJointModel.from_config(section),
@@ -189,6 +195,12 @@ class MockPsmNode(object):
                 now = self._now()
                 if kind == "servo_jp":
                     self.servo_count += 1
+                    stamp = (msg.header.stamp - self.start).to_sec() if not msg.header.stamp.is_zero() else None
+                    if self.catch_up and stamp is not None and stamp > self._model_time:
+                        # Applied at the model tick of its stamp (see spin), not all at once
+                        # after a stall of this process.
+                        self._pending_servo.append((stamp, q))
+                        return
                     events = self.mock.servo_jp(q, now)
                 else:
                     events = self.mock.move_jp(q, now)
@@ -283,17 +295,35 @@ class MockPsmNode(object):
 
     def spin(self):
         rate = rospy.Rate(self.rate)
-        rospy.loginfo("mock_psm: %s ready at %g Hz (state DISABLED, like a dVRK console at start)",
-                      self.arm, self.rate)
+        rospy.loginfo("mock_psm: %s ready at %g Hz (state DISABLED, like a dVRK console at start)%s",
+                      self.arm, self.rate, " (catching up missed ticks)" if self.catch_up else "")
+        model_time = None
         while not rospy.is_shutdown():
             with self.lock:
                 now = self._now()
                 if self.fault_at >= 0 and now >= self.fault_at:
                     self.fault_at = -1.0
                     self._publish_events(self.mock.inject_fault("fault injected by ~fault/fault_at", now))
-                self._publish_events(self.mock.tick(now))
+                ticks = 1
+                if self.catch_up:
+                    # One joint-model tick per 1/rate of ROS time, even when this loop woke late
+                    # (simulated time faster than the machine keeps up with): the arm then moves
+                    # at its simulated speed and only the publishing is coarser.
+                    period = 1.0 / self.rate
+                    if model_time is None or now - model_time > 100 * period or now < model_time:
+                        model_time = now - period  # start, too far behind, or the clock went back
+                    ticks = int((now - model_time) / period + 1e-6)
+                    model_time += ticks * period
+                for k in range(ticks):
+                    t_tick = now - (ticks - 1 - k) / self.rate
+                    while self._pending_servo and self._pending_servo[0][0] <= t_tick + 1e-9:
+                        _, q = self._pending_servo.pop(0)
+                        self._publish_events(self.mock.servo_jp(q, t_tick))
+                    self._publish_events(self.mock.tick(t_tick))
+                if self.catch_up:
+                    self._model_time = model_time
                 stopped = self.stop_publishing_at >= 0 and now >= self.stop_publishing_at
-                if self.mock.publishing and not stopped:
+                if self.mock.publishing and not stopped and ticks > 0:  # woke early: nothing new
                     self._publish_state(now)
             try:
                 rate.sleep()

@@ -1,0 +1,28 @@
+<!-- The simulated robot bench without the localisation node: the mock PSM, the simulated gamma
+     probe and, with sim_time:=true, a /clock running `speed` times faster than real time
+     (every node then uses simulated time). Included by demo.launch; used alone by
+     scripts/ros_evaluate.py and the rostests, which start the node once per episode.
+     roslaunch dvrk_radioguide sim_stack.launch target:="0.02 0.01 -0.225" sim_time:=true speed:=3 -->
+<launch>
+  <arg name="arm" default="PSM1"/>
+  <arg name="target" default="0.02 0.01 -0.225"/>
+  <arg name="noise" default="paper"/>
+  <arg name="seed" default="0"/>
+  <arg name="sim_time" default="false"/>
+  <arg name="speed" default="1.0"/>
+  <arg name="probe_rate" default="10.0"/>
+  <param name="/use_sim_time" value="$(arg sim_time)"/>
+  <node if="$(arg sim_time)" pkg="dvrk_radioguide" type="sim_clock.py" name="sim_clock" output="log">
+    <param name="speed" value="$(arg speed)"/>
+  </node>
+  <node pkg="dvrk_radioguide" type="mock_psm.py" name="mock_psm" output="log">
+    <param name="arm" value="$(arg arm)"/>
+  </node>
+  <node pkg="dvrk_radioguide" type="gamma_probe_sim.py" name="gamma_probe_sim" output="log">
+    <param name="arm" value="$(arg arm)"/>
+    <param name="target" value="$(arg target)"/>
+    <param name="noise" value="$(arg noise)"/>
+    <param name="seed" value="$(arg seed)"/>
+    <param name="rate" value="$(arg probe_rate)"/>
+  </node>
+</launch>

@@ -1,0 +1,152 @@
+"""``scripts/ros_evaluate.py``: the evaluation through the whole ROS stack, on simulated time.
+
+N episodes of one mode and spread: the targets are the batched evaluation's
+(``EpisodeSetup.draw_targets(sigma, N, seed)``), each played by the real node against the mock
+PSM and the simulated probe (``launch/sim_stack.launch``, ``/clock`` at ``--speed`` x real
+time, its own master on ``--port``), scored from the ground-truth topic like
+``evaluation.run_episodes`` scores a simulated episode, and printed with
+``evaluation.format_table``. Unless ``--no-batched``, the batched evaluation of the same mode,
+targets and seed is run too and printed beside, with the per-episode agreement.
+"""
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def _build_parser():
+    p = argparse.ArgumentParser(prog="ros_evaluate.py", description=__doc__.splitlines()[0])
+    p.add_argument("--mode", default="scan", help="hybrid, scan or drl")
+    p.add_argument("--sigma-mm", type=float, default=50.0, help="target spread (mm), as evaluate.py")
+    p.add_argument("--runs", type=int, default=24, help="episodes")
+    p.add_argument("--first", type=int, default=0, help="first episode index (targets first .. first+runs-1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the targets (and of the batched run)")
+    p.add_argument("--noise", default="paper", choices=("paper", "poisson"))
+    p.add_argument("--speed", type=float, default=2.0, help="simulated seconds per wall second")
+    p.add_argument("--port", type=int, default=11611, help="port of the ROS master started for this run")
+    p.add_argument("--out", default=os.path.join("results", "ros_evaluation"), help="output folder")
+    p.add_argument("--no-batched", action="store_true", help="skip the batched evaluation beside")
+    p.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit per episode")
+    return p
+
+
+def _results(scores, targets):
+    from ..evaluation import EpisodeResults
+
+    def col(name, dtype):
+        return np.array([s[name] for s in scores], dtype=dtype)
+
+    return EpisodeResults(
+        targets=np.asarray(targets, dtype=float), success=col("success", bool), hit_phase1=col("hit_phase1", np.int64),
+        hit_phase2=col("hit_phase2", np.int64), declared=col("declared", bool),
+        declared_distance_mm=col("declared_distance_mm", float), end_reason=col("end_reason", np.int64),
+        steps=col("steps", np.int64), phase1_steps=col("phase1_steps", np.int64),
+        phase2_steps=col("phase2_steps", np.int64), min_distance_mm=col("min_distance_mm", float),
+        cycles=int(col("steps", np.int64).sum()), wall_s=float(sum(s["wall_s"] for s in scores)))
+
+
+def main(argv=None, print_fn=print):
+    args = _build_parser().parse_args(argv)
+    from .. import episodes
+    from ..evaluation import evaluate, format_table, score
+
+    os.makedirs(args.out, exist_ok=True)
+    setup = episodes.EpisodeSetup.from_config()
+    targets = setup.draw_targets(args.sigma_mm, args.runs, args.seed, first=args.first)
+    start_tip = setup.start_pose()[:3, 3]
+    env = dict(os.environ, ROS_MASTER_URI="http://localhost:%d" % args.port)
+    env.setdefault("ROS_HOSTNAME", "localhost")
+    os.environ.update({"ROS_MASTER_URI": env["ROS_MASTER_URI"], "ROS_HOSTNAME": env["ROS_HOSTNAME"]})
+    stack_log = open(os.path.join(args.out, "stack.log"), "w")
+    stack = subprocess.Popen(
+        ["roslaunch", "-p", str(args.port), "dvrk_radioguide", "sim_stack.launch", "sim_time:=true",
+         "speed:=%g" % args.speed, "noise:=%s" % args.noise, "seed:=%d" % args.seed,
+         "target:=%s" % " ".join("%.9f" % v for v in targets[0])],
+        stdout=stack_log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+    scores = []
+    t0 = time.time()
+    try:
+        import rospy
+
+        from .stack_episodes import StackEpisodes
+
+        deadline = time.time() + 60
+        while True:
+            try:
+                import rosgraph
+
+                if rosgraph.Master("/ros_evaluate").is_online() and rospy.get_param("/use_sim_time", False) is True:
+                    break
+            except Exception:
+                pass
+            if time.time() > deadline or stack.poll() is not None:
+                raise RuntimeError("the simulated stack did not come up (see %s)" % stack_log.name)
+            time.sleep(0.5)
+        rospy.init_node("ros_evaluate", disable_signals=True)
+        runner = StackEpisodes(args.mode, os.path.join(args.out, "records"),
+                               node_params={"noise": args.noise}, timeout_s=args.timeout_s,
+                               start_tip=start_tip, radius_mm=setup.radius_mm,
+                               max_phase1_steps=setup.max_phase1_steps, max_phase2_steps=setup.max_phase2_steps)
+        for i, target in enumerate(targets):
+            s = runner.run(target, index=args.first + i)
+            scores.append(s)
+            print_fn("[ros_evaluate] episode %d/%d: %s, %s, %d steps, closest %.1f mm, final %.1f mm, %.0f s wall"
+                     % (i + 1, len(targets), "success" if s["success"] else "miss", s["outcome"], s["steps"],
+                        s["min_distance_mm"], s["final_distance_mm"], s["wall_s"]))
+    finally:
+        stack.send_signal(signal.SIGINT)
+        try:
+            stack.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            stack.kill()
+        stack_log.close()
+    res = _results(scores, targets)
+    row = score(res, args.mode, args.sigma_mm, setup.radius_mm)
+    row["mode"] = "%s (ROS)" % args.mode
+    rows = [row]
+    agreement = None
+    if not args.no_batched:
+        brow, bres = evaluate(args.mode, args.sigma_mm, args.first + args.runs, args.seed, args.noise, setup=setup)
+        if args.first:
+            bres_success = bres.success[args.first:]
+            brow = score(bres._replace(**{k: getattr(bres, k)[args.first:] for k in bres._fields
+                                          if k not in ("cycles", "wall_s")}), args.mode, args.sigma_mm)
+        else:
+            bres_success = bres.success
+        brow["mode"] = "%s (batched)" % args.mode
+        rows.append(brow)
+        agreement = float(np.mean(bres_success == res.success))
+    table = format_table(rows)
+    print_fn(table)
+    lines = ["Targets: EpisodeSetup.draw_targets(%g mm, %d, seed %d, first %d); noise %s; /clock at %g x real time."
+             % (args.sigma_mm, args.runs, args.seed, args.first, args.noise, args.speed),
+             "Wall time %.0f s for %d ROS episodes." % (time.time() - t0, len(scores))]
+    if agreement is not None:
+        lines.append("Per-episode agreement of success (ROS vs batched, same targets): %.3f" % agreement)
+        lo, hi = rows[1]["ci_low"], rows[1]["ci_high"]
+        inside = lo <= rows[0]["success_rate"] <= hi
+        lines.append("ROS success rate %.3f is %s the batched 95%% CI [%.3f, %.3f]"
+                     % (rows[0]["success_rate"], "within" if inside else "OUTSIDE", lo, hi))
+    for line in lines:
+        print_fn(line)
+    with open(os.path.join(args.out, "results.md"), "w") as f:
+        f.write("# ROS-stack evaluation\n\n" + table + "\n\n" + "\n".join(lines) + "\n")
+    with open(os.path.join(args.out, "episodes.json"), "w") as f:
+        json.dump([{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in s.items()}
+                   for s in scores], f, indent=1)
+    with open(os.path.join(args.out, "results.json"), "w") as f:
+        json.dump([{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()}
+                   for r in rows], f, indent=1)
+    return rows, scores
+
+
+def script_main():
+    try:
+        main()
+    except KeyboardInterrupt:
+        sys.exit(130)
