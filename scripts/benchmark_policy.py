@@ -32,6 +32,7 @@ from dvrk_radioguide.sim import BatchedSimulator, default_kinematics
 
 
 def _percentiles(values):
+    values = [v[0] if isinstance(v, tuple) else v for v in values]
     if not values:
         return {"n": 0, "p50_ms": None, "p99_ms": None}
     a = np.asarray(values) * 1e3
@@ -55,12 +56,13 @@ def controller_step_times(episodes_n=8, sigma_mm=50.0, seed=0):
         obs = builder.reset(q, cps)
         ctrl.reset(obs)
         for _ in range(400):
+            in_policy = bool(ctrl.in_phase2[0])
             t0, c0 = time.perf_counter(), time.process_time()
             dec = ctrl.act(obs)
             dt, dc = time.perf_counter() - t0, time.process_time() - c0
             is_heavy = bool(ctrl.last_refit[0] | ctrl.last_round_end[0])
-            (heavy if is_heavy else ordinary).append(dt)
-            (heavy_cpu if is_heavy else ordinary_cpu).append(dc)
+            (heavy if is_heavy else ordinary).append((dt, in_policy))
+            (heavy_cpu if is_heavy else ordinary_cpu).append((dc, in_policy))
             if bool(dec.done[0] | dec.localized[0]):
                 break
             q, cps, _ = sim.step(dec.q_setpoint)
@@ -90,13 +92,18 @@ def run(print_fn=print, episodes_n=8, envs=256, steps=120, table=None):
     out = {"threads": torch.get_num_threads(), "load_average": os.getloadavg()[0]}
     ordinary, heavy, ordinary_cpu, heavy_cpu = controller_step_times(episodes_n)
     out["hybrid_step_ordinary"] = _percentiles(ordinary)
+    for tag, flag in (("scan", False), ("policy", True)):
+        w = [v for v in ordinary if v[1] == flag]
+        c = [v for v in ordinary_cpu if v[1] == flag]
+        out["hybrid_step_ordinary_%s" % tag], out["hybrid_step_ordinary_%s_cpu" % tag] = _percentiles(w), _percentiles(c)
     out["hybrid_step_round_end_or_refit"] = _percentiles(heavy)
     out["hybrid_step_ordinary_cpu"] = _percentiles(ordinary_cpu)
     out["hybrid_step_round_end_or_refit_cpu"] = _percentiles(heavy_cpu)
-    for name in ("hybrid_step_ordinary", "hybrid_step_round_end_or_refit"):
+    for name in ("hybrid_step_ordinary", "hybrid_step_ordinary_scan", "hybrid_step_ordinary_policy",
+                 "hybrid_step_round_end_or_refit"):
         r, c = out[name], out[name + "_cpu"]
-        print_fn("hybrid act() at batch 1, %-17s n=%5d  wall p50 %.3f ms p99 %.3f ms | process CPU p50 %.3f ms p99 %.3f ms"
-                 % (name.split("_", 2)[2] + ":", r["n"], r["p50_ms"] or float("nan"), r["p99_ms"] or float("nan"),
+        print_fn("hybrid act() at batch 1, %-24s n=%5d  wall p50 %.3f ms p99 %.3f ms | process CPU p50 %.3f ms p99 %.3f ms"
+                 % (name.split("_", 2)[2].replace("_", " ") + ":", r["n"], r["p50_ms"] or float("nan"), r["p99_ms"] or float("nan"),
                     c["p50_ms"] or float("nan"), c["p99_ms"] or float("nan")))
     sps, tps = training_steps_per_s(envs, steps)
     out["training_env_steps_per_s"] = sps

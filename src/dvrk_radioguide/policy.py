@@ -122,7 +122,7 @@ class PolicyObservation(object):
         self.cps = torch.cat([cps[:, None], self.cps[:, :-1]], 1)
         self.tips = torch.cat([tip[:, None], self.tips[:, :-1]], 1)
 
-    def joint_steps(self, q, tip, axis, source):
+    def joint_steps(self, q, tip, axis, source, jac=None):
         """Three damped least-squares joint steps (N, 18), in units of action_max: the tip towards
         the estimate less the standoff (orientation held), the axis turned onto it (tip held), and the tip forward
         along the axis by goal_clip_mm (orientation held)."""
@@ -142,7 +142,7 @@ class PolicyObservation(object):
         zero = torch.zeros_like(err_p)
         rhs = torch.stack([torch.cat([err_p, zero], -1), torch.cat([zero, err_r], -1),
                            torch.cat([axis * clip, zero], -1)], -1)  # (N, 6, 3)
-        jac = self.kin.jacobian_probe(q) * self.action_max  # columns in units of the action bound
+        jac = (self.kin.jacobian_probe(q) if jac is None else jac) * self.action_max  # columns per action bound
         jjt = torch.matmul(jac, jac.transpose(1, 2)) + self.eye
         dq = torch.matmul(jac.transpose(1, 2), torch.linalg.solve(jjt, rhs))  # (N, 6, 3)
         return dq.transpose(1, 2).reshape(self.n, 18).clamp(-3.0, 3.0)
@@ -181,7 +181,9 @@ class PolicyObservation(object):
         sig_f = signal_feature(filt, self.params, act)[:, None]
         dtips = ((self.tips[:, 1:] - tip[:, None]) / 0.01).clamp(-5.0, 5.0).reshape(self.n, -1)
         rel = source - tip
-        pose = self.kin.probe_pose(q)
+        # one pass of the chain gives the probe pose and its Jacobian (q comes from an Observation,
+        # whose forward kinematics already checked it)
+        pose, jac = self.kin._probe_pose_jacobian(q)
         rel_probe = torch.matmul(pose[:, :3, :3].transpose(1, 2), rel.unsqueeze(-1)).squeeze(-1)
         dist = rel.norm(dim=-1, keepdim=True)
         cosang = (rel * axis).sum(-1, keepdim=True) / dist.clamp_min(1e-12)
@@ -193,7 +195,7 @@ class PolicyObservation(object):
             angle / (0.5 * math.pi), (torch.log10(sigma) / 3.0)[:, None],
             estimate.ok.to(dt)[:, None], has_estimate.to(dt)[:, None],
             torch.log(act / self.believed).clamp(-3.0, 3.0)[:, None],
-            self.joint_steps(q, tip, axis, source),
+            self.joint_steps(q, tip, axis, source, jac),
         ]
         x = torch.cat(parts, -1)
         return torch.nan_to_num(x, nan=0.0).to(torch.float32)

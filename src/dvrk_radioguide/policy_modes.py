@@ -9,7 +9,8 @@ two so that the PPO training environment runs exactly the code the robot node ru
   I's history. Phase II arms append the observation to the history, refit every
   ``refit_every`` steps (warm-started from their estimate, ``refit_iterations`` LM iterations)
   and apply the stop rule after each refit (reading level: the Kalman-filtered CPS). x (N, D)
-  is the policy observation of every arm, ``need`` (N,) the arms that take a policy action now.
+  is the policy observation of every arm (all zeros when no arm needs one this cycle), ``need``
+  (N,) the arms that take a policy action now.
 - ``command(u)`` -> ``Decision``: the Phase II arms move by the action (``PolicyObservation.
   setpoint``), the Phase I arms by their scanner setpoint, done arms hold.
 
@@ -192,9 +193,11 @@ class PolicyController(PhaseOneController):
                 self.localized[idx] = self.localized[idx] | found
                 self.done[idx] = self.done[idx] | found
         self.features.update(obs)
-        # the estimate's angle/distance follow the current pose between refits
-        x = self.features.build(obs, self.estimate, self.has_estimate)
         self.need = phase2 & ~self.done
+        if bool(self.need.any()):
+            x = self.features.build(obs, self.estimate, self.has_estimate)
+        else:  # no arm takes a policy action this cycle (all scanning or done): nothing to build
+            x = torch.zeros(self.n, self.features.size)
         self.settle = torch.zeros_like(self.need)
         if self.section["settle_distance_mm"] > 0 and bool(self.need.any()):
             est = self._est
