@@ -310,13 +310,11 @@ def test_evaluate_script_end_to_end(tmp_path):
     (["--noise", "gauss"], "--noise"),
     (["--dwell-s", "0"], "--dwell-s"),
     (["--activity-scale", "x"], "--activity-scale"),
-    (["--mode", "drl"], "'drl'"),
+    (["--sigma-abs", "-1"], "--sigma-abs"),
 ])
 def test_bad_arguments_exit_2(tmp_path, capsys, args, message):
-    from dvrk_radioguide import evaluation, modes
+    from dvrk_radioguide import evaluation
 
-    if args == ["--mode", "drl"] and "drl" in modes.MODES:
-        pytest.skip("the drl mode exists now")
     with pytest.raises(SystemExit) as exc:
         evaluation.main(args + ["--out", str(tmp_path / "x"), "--no-progress"])
     assert exc.value.code == 2

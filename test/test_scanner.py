@@ -493,11 +493,11 @@ def test_make_controller_names_its_modes(kin):
     from dvrk_radioguide.counting_noise import NoiseModel
     from dvrk_radioguide.modes import ControllerError, make_controller
 
-    with pytest.raises(ControllerError, match="not implemented yet; available: scan"):
-        make_controller("hybrid", 1, kin, ProbeParams(), NoiseModel("paper"))
     with pytest.raises(ControllerError, match="unknown mode 'scna'"):
         make_controller("scna", 1, kin, ProbeParams(), NoiseModel("paper"))
     with pytest.raises(ConfigError, match="unknown section"):
         make_controller("scan", 1, kin, ProbeParams(), NoiseModel("paper"), config={"scanners": {}})
     ctrl = make_controller("scan", 1, kin, ProbeParams(), NoiseModel("paper"))
     assert ctrl.mode == "scan" and ctrl.scanner.cfg["alpha0_deg"] == 30.0
+    for mode in ("hybrid", "drl"):  # the policy modes share the scanner and the interface
+        assert make_controller(mode, 1, kin, ProbeParams(), NoiseModel("paper")).mode == mode
