@@ -36,6 +36,7 @@ from ..kinematics import IKError, PsmKinematics, rotation_log
 from ..mock_psm import GOAL_REACHED, MockPsm
 from ..operating_state import ERROR, OPERATING_STATE, STATUS, WARNING
 from ..urdf_kdl import pose_matrix
+from .arm_client import pose_to_matrix
 from .crtk import OperatingState, StringStamped
 
 
@@ -209,8 +210,6 @@ class MockPsmNode(object):
 
     def _on_pose(self, kind):
         def callback(msg):
-            from .arm_client import pose_to_matrix
-
             target_local = np.linalg.solve(self.base, pose_to_matrix(msg.pose))
             with self.lock:
                 seed = self.mock.setpoint
