@@ -56,18 +56,19 @@ PAPER_SUCCESS = {
 PAPER_STEPS = {"scan": (None, None), "drl": (0, 109), "hybrid": (52, 95)}
 PAPER_STEPS_TEXT = {"scan": "High", "drl": "109", "hybrid": "52 + 95"}
 
-END_DONE, END_FAULT, END_CAP, END_NOT_RUN = 0, 1, 2, -1
+END_DONE, END_FAULT, END_CAP, END_REFUSED, END_NOT_RUN = 0, 1, 2, 3, -1
 
 Z_95 = 1.959963984540054
 
 #: What ``run_episodes`` returns: per-episode numpy arrays (targets (runs, 3) m, success, the
 #: Phase I/II steps to the first hit, the declaration and the tip's distance then, why the
 #: episode ended, its steps by phase, the closest approach), the control cycles the pool ran
-#: and the wall time.
+#: and the wall time; safety_counts: the safety envelope's verdicts over all commands
+#: ({'ok', 'clipped', 'refused'} -> count) or None.
 EpisodeResults = collections.namedtuple(
     "EpisodeResults",
     "targets success hit_phase1 hit_phase2 declared declared_distance_mm end_reason steps "
-    "phase1_steps phase2_steps min_distance_mm cycles wall_s")
+    "phase1_steps phase2_steps min_distance_mm cycles wall_s safety_counts", defaults=(None,))
 
 
 class EvaluationError(ValueError):
@@ -194,7 +195,10 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
             declared = get(stopping & torch.as_tensor(decision.localized, device=device))
             out["declared"][ep] = declared
             out["declared_distance_mm"][ep] = np.where(declared, get(last_d), np.nan)
-            out["end_reason"][ep] = np.where(get(stopping), END_DONE, np.where(get(faulted), END_FAULT, END_CAP))
+            refused = getattr(controller, "refused", None)
+            refused = get(refused) if refused is not None else np.zeros(len(ep), dtype=bool)
+            out["end_reason"][ep] = np.where(get(stopping), np.where(refused, END_REFUSED, END_DONE),
+                                             np.where(get(faulted), END_FAULT, END_CAP))
             if progress is not None:
                 progress(len(ep))
             # Refill the ended arms with the next episodes; idle the rest.
@@ -219,7 +223,10 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
                 d = sim.last_info["distance_mm"]
                 state["min_d"] = torch.where(refill, d, state["min_d"])
         last_d = d.clone()
-    return EpisodeResults(targets=targets, cycles=cycles, wall_s=time.perf_counter() - t0, **out)
+    envelope = getattr(controller, "envelope", None)
+    counts = dict(envelope.counts) if envelope is not None else None
+    return EpisodeResults(targets=targets, cycles=cycles, wall_s=time.perf_counter() - t0, safety_counts=counts,
+                          **out)
 
 
 def _mean_or_none(values):
@@ -244,6 +251,8 @@ def score(results, mode, sigma_mm, radius_mm=5.0):
         "selfstop_steps_mean": _mean_or_none(results.steps[true_stop]),
         "fault_rate": float((results.end_reason == END_FAULT).mean()),
         "cap_rate": float((results.end_reason == END_CAP).mean()),
+        "refused_rate": float((results.end_reason == END_REFUSED).mean()),
+        "safety_counts": results.safety_counts,
         "steps_mean": float(results.steps.mean()),
         "min_distance_mm_median": float(np.median(results.min_distance_mm)),
         "paper_success_rate": PAPER_SUCCESS.get(mode, {}).get(float(sigma_mm)),
@@ -282,20 +291,29 @@ def _fmt(value, spec="%.1f"):
     return "-" if value is None else spec % value
 
 
+def _clipped_text(counts):
+    """Share of all commands the safety envelope clipped (or '-' without an envelope)."""
+    if not counts:
+        return "-"
+    total = sum(counts.values())
+    return "%.4f" % (counts.get("clipped", 0) / float(total)) if total else "-"
+
+
 def format_table(rows):
     """The results as a Markdown table like the paper's Tables I and II, with its numbers beside."""
     lines = [
         "| mode | sigma (mm) | runs | success [95% CI] | paper | phase I steps | phase II steps | paper steps "
-        "| self-stop true | self-stop false | faults | capped |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| self-stop true | self-stop false | faults | capped | refused | clipped cmds |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         paper = r.get("paper_success_rate")
-        lines.append("| %s | %g | %d | %.3f [%.3f, %.3f] | %s | %s | %s | %s | %.3f | %.3f | %.3f | %.3f |" % (
-            r["mode"], r["sigma_mm"], r["runs"], r["success_rate"], r["ci_low"], r["ci_high"],
-            "-" if paper is None else "%.2f" % paper, _fmt(r["phase1_steps_mean"]), _fmt(r["phase2_steps_mean"]),
-            PAPER_STEPS_TEXT.get(r["mode"], "-"), r["selfstop_true_rate"], r["selfstop_false_rate"],
-            r["fault_rate"], r["cap_rate"]))
+        lines.append("| %s | %g | %d | %.3f [%.3f, %.3f] | %s | %s | %s | %s | %.3f | %.3f | %.3f | %.3f | %s | %s |"
+                     % (r["mode"], r["sigma_mm"], r["runs"], r["success_rate"], r["ci_low"], r["ci_high"],
+                        "-" if paper is None else "%.2f" % paper, _fmt(r["phase1_steps_mean"]),
+                        _fmt(r["phase2_steps_mean"]), PAPER_STEPS_TEXT.get(r["mode"], "-"), r["selfstop_true_rate"],
+                        r["selfstop_false_rate"], r["fault_rate"], r["cap_rate"], _fmt(r.get("refused_rate"), "%.3f"),
+                        _clipped_text(r.get("safety_counts"))))
     return "\n".join(lines)
 
 
@@ -311,7 +329,9 @@ def describe_setup(rows, setup):
         "Phase I; Phase I capped at %d steps. Steps are means over the successes, to the first such step."
         % (r["radius_mm"], r["max_phase2_steps"], r["max_phase1_steps"]),
         "Self-stop: the controller's own 'localized' declaration, true if the tip is then within %g mm, "
-        "false otherwise; rates over all runs. Faults: joint tracking faults; capped: step cap reached."
+        "false otherwise; rates over all runs. Faults: joint tracking faults; capped: step cap reached; "
+        "refused: stopped by the safety envelope (config/safety.yaml); clipped cmds: share of all commands "
+        "it shortened."
         % r["radius_mm"],
         "Targets: nominal %s mm from the start tip, isotropic normal spread sigma, seed %d; simulator %s on %s, "
         "%d arms stepped together." % (
@@ -343,7 +363,7 @@ def write_results(rows, per_episode, out_dir, setup):
                     i, res.targets[i, 0], res.targets[i, 1], res.targets[i, 2], res.success[i],
                     res.hit_phase1[i], res.hit_phase2[i], res.declared[i],
                     "" if np.isnan(res.declared_distance_mm[i]) else "%.3f" % res.declared_distance_mm[i],
-                    {END_DONE: "done", END_FAULT: "fault", END_CAP: "cap"}.get(int(res.end_reason[i]), "not_run"),
+                    {END_DONE: "done", END_FAULT: "fault", END_CAP: "cap", END_REFUSED: "refused"}.get(int(res.end_reason[i]), "not_run"),
                     res.steps[i], res.phase1_steps[i], res.phase2_steps[i], res.min_distance_mm[i]))
 
 

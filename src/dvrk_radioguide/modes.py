@@ -233,14 +233,69 @@ def _same_device(a, b):
 _LATER = {}
 
 
-def make_controller(mode, n, kinematics, probe_params, noise, config=None, device="cpu"):
-    """A ``Controller`` for ``n`` arms.
+class EnvelopedController(Controller):
+    """A mode's controller behind the safety envelope (``safety.BatchedSafetyEnvelope``).
+
+    Every setpoint the mode returns is filtered against the arm's measured joints; an arm whose
+    command is refused holds its last setpoint and is done from then on, never localised (the
+    robot node aborts there). ``last_status`` (N,) holds each arm's last ``safety.STATUS_*``;
+    ``refused`` (N,) which arms were stopped. Other attributes are the mode's own.
+    """
+
+    def __init__(self, inner, envelope):
+        self.inner = inner
+        self.envelope = envelope
+        self.mode = inner.mode
+        n, dev = envelope.n, envelope.lower.device
+        self.last_setpoint = torch.zeros(n, 6, dtype=envelope.lower.dtype, device=dev)
+        self.last_status = torch.zeros(n, dtype=torch.long, device=dev)
+        self.refused = torch.zeros(n, dtype=torch.bool, device=dev)
+        self.was_done = torch.zeros(n, dtype=torch.bool, device=dev)
+
+    def __getattr__(self, name):  # the mode's estimate, scanner, step caps...
+        if name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+    def reset(self, obs, mask=None):
+        self.inner.reset(obs, mask)
+        m = self.inner._mask(mask) if hasattr(self.inner, "_mask") else (
+            torch.ones(self.envelope.n, dtype=torch.bool, device=self.refused.device) if mask is None
+            else torch.as_tensor(mask, device=self.refused.device) != 0)
+        self.envelope.set_box(obs.tip, obs.axis, m)
+        self.last_setpoint = torch.where(m.unsqueeze(-1), obs.q.to(self.last_setpoint.dtype), self.last_setpoint)
+        self.refused &= ~m
+        self.was_done &= ~m
+        self.last_status = torch.where(m, torch.zeros_like(self.last_status), self.last_status)
+
+    def act(self, obs):
+        from .safety import STATUS_REFUSED
+
+        decision = self.inner.act(obs)
+        q, status = self.envelope.filter(obs.q, decision.q_setpoint, self.last_setpoint)
+        self.refused = self.refused | (status == STATUS_REFUSED)
+        # Refused, or done at an earlier cycle: hold the last setpoint sent (no creeping on after
+        # a clipped final move).
+        q = torch.where((self.refused | self.was_done).unsqueeze(-1), self.last_setpoint, q)
+        self.last_setpoint = q
+        self.last_status = status
+        done = torch.as_tensor(decision.done, device=q.device) | self.refused
+        self.was_done = self.was_done | done
+        localized = torch.as_tensor(decision.localized, device=q.device) & ~self.refused
+        return Decision(q, done, localized, decision.phase)
+
+
+def make_controller(mode, n, kinematics, probe_params, noise, config=None, device="cpu", safety=None,
+                    control_period_s=0.1):
+    """A ``Controller`` for ``n`` arms, behind the safety envelope.
 
     mode: a registered mode name ('scan', 'hybrid', 'drl'). kinematics: ``BatchedPsmKinematics`` (its dtype is
     used; its device must be ``device``). probe_params: the believed ``ProbeParams``. noise: the
     ``NoiseModel`` that weights readings in the angle module. config: None (config/controller.yaml),
-    a path, or a dict of sections.
+    a path, or a dict of sections. safety: None (config/safety.yaml), a path, or an ``envelope``
+    section dict; there is no way to leave the envelope out. control_period_s: one ``act`` cycle.
     """
+    from .safety import BatchedSafetyEnvelope, load_safety_config
     if mode not in MODES:
         if mode in _LATER:
             raise ControllerError("mode %r (%s) is not implemented yet; available: %s"
@@ -249,7 +304,9 @@ def make_controller(mode, n, kinematics, probe_params, noise, config=None, devic
     if not _same_device(torch.device(device), kinematics.device):
         raise ControllerError("device %s differs from the kinematics' device %s" % (device, kinematics.device))
     cfg = controller_config(config)
-    return MODES[mode](n, kinematics, probe_params, noise, cfg)
+    section = safety if isinstance(safety, dict) else load_safety_config(safety)
+    envelope = BatchedSafetyEnvelope(kinematics, n, section, control_period_s=control_period_s)
+    return EnvelopedController(MODES[mode](n, kinematics, probe_params, noise, cfg), envelope)
 
 
 # The policy modes live in policy_modes.py (they build on PhaseOneController above).

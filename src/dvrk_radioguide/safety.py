@@ -11,14 +11,21 @@ setpoint that is guaranteed to be
 or it refuses: it returns ``None`` with the reason, and the caller sends nothing (the arm holds).
 Commands are clipped (joint limits, step size) or shortened along their own direction (tip
 speed, box) rather than distorted, so a clipped command still points where the controller wanted.
-Pure Python on numpy: the node, the mock-driven tests and the batched evaluation share it.
+``SafetyEnvelope`` (numpy, one arm) is the node's last gate before ``servo_jp``;
+``BatchedSafetyEnvelope`` (torch, N arms) applies the same rules inside every controller that
+``modes.make_controller`` builds, so the batched evaluation measures the filtered commands the
+robot receives. Both read ``config/safety.yaml``; tests hold them equal.
 """
 import collections
+import math
 
 import numpy as np
+import torch
 
 from . import psm_model
-from .config import Field
+from .config import Field, load_config, package_file
+
+CONFIG_FILE = ("config", "safety.yaml")
 
 SAFETY_SCHEMA = {
     "joint_margin_rad": Field(float, 0.02, "margin inside the revolute joint limits (rad)", low=0.0, high=0.5),
@@ -31,8 +38,16 @@ SAFETY_SCHEMA = {
     "max_tip_speed_m_s": Field(float, 0.15, "largest probe-tip speed (m/s)", low=0.0, high=1.0),
     "box_below_m": Field(float, 0.20, "box: how far the tip may go along the start probe axis (m)", low=0.0),
     "box_above_m": Field(float, 0.06, "box: how far the tip may go back against the start axis (m)", low=0.0),
-    "box_side_m": Field(float, 0.15, "box: how far the tip may go across the start axis (m)", low=0.0),
+    # The box must hold the task's workspace: the evaluation's 70 mm spread puts targets up to
+    # 0.24 m across the start axis and 0.16 m along it (docs/safety.md). Shrink it to the phantom.
+    "box_side_m": Field(float, 0.25, "box: how far the tip may go across the start axis (m)", low=0.0),
 }
+
+
+def load_safety_config(path=None):
+    """The validated ``envelope`` section of ``config/safety.yaml`` (or of ``path``)."""
+    path = package_file(*CONFIG_FILE) if path in (None, "") else path
+    return load_config(path, {"envelope": SAFETY_SCHEMA})["envelope"]
 
 #: What ``filter`` did: ``status`` in {'ok', 'clipped', 'refused'}; ``reason`` says why (or '').
 Verdict = collections.namedtuple("Verdict", "status reason")
@@ -44,7 +59,7 @@ class SafetyEnvelope(object):
     def __init__(self, kinematics, section=None, control_period_s=0.1):
         from .config import validate_section
 
-        self.cfg = validate_section(section, SAFETY_SCHEMA, "safety")
+        self.cfg = validate_section(section, SAFETY_SCHEMA, "safety.yaml: envelope")
         if not control_period_s > 0:
             raise ValueError("control_period_s must be > 0, got %r" % (control_period_s,))
         self.kin = kinematics
@@ -136,3 +151,127 @@ class SafetyEnvelope(object):
         else:
             reason = ""
         return q, Verdict("clipped" if clipped else "ok", reason)
+
+    def check_setpoint(self, q_previous, q):
+        """Why ``q`` may not be streamed after ``q_previous`` (a servo tick), or None if it may.
+
+        The node's per-setpoint guard: each interpolated ``servo_jp`` setpoint must be finite,
+        inside the limit margin and the box, and no further from the previous one than a whole
+        cycle's step allows.
+        """
+        q = np.asarray(q, dtype=float).reshape(-1)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            return "the setpoint is not 6 finite joint values"
+        if np.any(q < self.lower - 1e-9) or np.any(q > self.upper + 1e-9):
+            return "the setpoint %s is outside the joint limits less their margin" % np.round(q, 4).tolist()
+        if q_previous is not None:
+            step = np.abs(q - np.asarray(q_previous, dtype=float).reshape(-1))
+            if not np.all(step <= self.max_step + 1e-9):
+                return "the setpoint jumps %s from the previous one (allowed %s per cycle)" % (
+                    np.round(step, 4).tolist(), self.max_step.tolist())
+        if not self.in_box(self._tip(q), slack=1e-7):
+            return "the setpoint puts the probe tip outside the safety box around the start pose"
+        return None
+
+
+#: ``BatchedSafetyEnvelope.filter`` statuses, per arm.
+STATUS_OK, STATUS_CLIPPED, STATUS_REFUSED = 0, 1, 2
+STATUS_NAMES = {STATUS_OK: "ok", STATUS_CLIPPED: "clipped", STATUS_REFUSED: "refused"}
+
+
+class BatchedSafetyEnvelope(object):
+    """``SafetyEnvelope``'s rules for N arms at once, in torch (the controllers' side).
+
+    ``filter(q_current, q_command, q_hold)`` returns ``(q_out, status)``: a refused arm gets
+    ``q_hold`` (its last setpoint: the arm holds, as when the node sends nothing).
+    """
+
+    HALVINGS = 40
+
+    def __init__(self, kinematics, n, section=None, control_period_s=0.1):
+        from .config import validate_section
+
+        self.cfg = validate_section(section, SAFETY_SCHEMA, "safety.yaml: envelope")
+        if not control_period_s > 0:
+            raise ValueError("control_period_s must be > 0, got %r" % (control_period_s,))
+        self.kin, self.n = kinematics, int(n)
+        dt, dev = kinematics.dtype, kinematics.device
+        revolute = np.array([t == psm_model.REVOLUTE for t in psm_model.JOINT_TYPES])
+        margin = np.where(revolute, self.cfg["joint_margin_rad"], self.cfg["joint_margin_m"])
+        self.lower = torch.as_tensor(psm_model.JOINT_LOWER + margin, dtype=dt, device=dev)
+        self.upper = torch.as_tensor(psm_model.JOINT_UPPER - margin, dtype=dt, device=dev)
+        self.max_step = torch.as_tensor(self.cfg["max_joint_step"], dtype=dt, device=dev)
+        self.max_tip_step = self.cfg["max_tip_speed_m_s"] * float(control_period_s)
+        self.box_origin = torch.zeros(self.n, 3, dtype=dt, device=dev)
+        self.box_frame = torch.eye(3, dtype=dt, device=dev).repeat(self.n, 1, 1)
+        self.has_box = torch.zeros(self.n, dtype=torch.bool, device=dev)
+        self.bad_box = torch.zeros(self.n, dtype=torch.bool, device=dev)  # start pose not finite
+        self.counts = {"ok": 0, "clipped": 0, "refused": 0}
+
+    def set_box(self, start_tip, start_axis, mask=None):
+        """Centre each masked arm's box on its start tip (N, 3) and probe axis (N, 3)."""
+        dt, dev = self.box_origin.dtype, self.box_origin.device
+        tip = torch.as_tensor(start_tip, dtype=dt, device=dev).reshape(self.n, 3)
+        axis = torch.as_tensor(start_axis, dtype=dt, device=dev).reshape(self.n, 3)
+        mask = torch.ones(self.n, dtype=torch.bool, device=dev) if mask is None else \
+            torch.as_tensor(mask, device=dev).reshape(self.n) != 0
+        ok = torch.isfinite(tip).all(-1) & torch.isfinite(axis).all(-1) & (axis.norm(dim=-1) > 0)
+        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        helper = torch.zeros_like(axis)
+        use_x = axis[:, 0].abs() < 0.9
+        helper[:, 0] = use_x.to(dt)
+        helper[:, 1] = (~use_x).to(dt)
+        u = torch.cross(axis, helper, dim=-1)
+        u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        v = torch.cross(axis, u, dim=-1)
+        frame = torch.stack([u, v, axis], dim=-1)
+        self.box_origin = torch.where(mask.unsqueeze(-1), tip, self.box_origin)
+        self.box_frame = torch.where(mask.view(-1, 1, 1), frame, self.box_frame)
+        self.has_box = self.has_box | mask
+        # An arm whose start pose is not finite gets no usable box: everything is refused.
+        self.bad_box = torch.where(mask, ~ok, self.bad_box)
+
+    def in_box(self, tip, slack=1e-9):
+        local = torch.einsum("nji,nj->ni", self.box_frame, tip - self.box_origin)
+        side = self.cfg["box_side_m"] + slack
+        inside = (local[:, 0].abs() <= side) & (local[:, 1].abs() <= side) \
+            & (local[:, 2] >= -self.cfg["box_above_m"] - slack) & (local[:, 2] <= self.cfg["box_below_m"] + slack)
+        return (inside | ~self.has_box) & ~self.bad_box
+
+    def _tip(self, q):
+        return self.kin.probe_tip_axis(q)[0]
+
+    def filter(self, q_current, q_command, q_hold=None):
+        q_current = torch.as_tensor(q_current, dtype=self.lower.dtype, device=self.lower.device)
+        q_command = torch.as_tensor(q_command, dtype=self.lower.dtype, device=self.lower.device)
+        q_hold = q_current if q_hold is None else q_hold
+        finite = torch.isfinite(q_current).all(-1) & torch.isfinite(q_command).all(-1)
+        cur = torch.where(finite.unsqueeze(-1), q_current, torch.zeros_like(q_current))
+        cmd = torch.where(finite.unsqueeze(-1), q_command, cur)
+        inside = ((cur >= self.lower - 1e-9) & (cur <= self.upper + 1e-9)).all(-1)
+        tip_now = self._tip(cur)
+        valid = finite & inside & self.in_box(tip_now)
+        q = torch.minimum(torch.maximum(cmd, self.lower), self.upper)
+        step = torch.minimum(torch.maximum(q - cur, -self.max_step), self.max_step)
+        clipped = ((cur + step - cmd).abs() > 1e-12).any(-1)
+        scale = torch.ones_like(cur[:, 0])
+        settled = ~valid
+        for _ in range(self.HALVINGS):
+            q = cur + scale.unsqueeze(-1) * step
+            tip = self._tip(q)
+            bad = ((tip - tip_now).norm(dim=-1) > self.max_tip_step) | ~self.in_box(tip)
+            bad = bad & ~settled
+            if not bool(bad.any()):
+                break
+            scale = torch.where(bad, 0.5 * scale, scale)
+        else:
+            valid = valid & ~bad
+        clipped = clipped | (scale < 1.0)
+        q = torch.minimum(torch.maximum(cur + scale.unsqueeze(-1) * step, self.lower), self.upper)
+        status = torch.where(clipped, torch.full_like(scale, STATUS_CLIPPED, dtype=torch.long),
+                             torch.full_like(scale, STATUS_OK, dtype=torch.long))
+        status = torch.where(valid, status, torch.full_like(status, STATUS_REFUSED))
+        q = torch.where(valid.unsqueeze(-1), q, q_hold)
+        for code, name in STATUS_NAMES.items():
+            self.counts[name] += int((status == code).sum())
+        return q, status
