@@ -112,3 +112,89 @@ def test_unknown_config_key_is_an_error():
 
     with pytest.raises(ConfigError, match="max_tip_sped"):
         SafetyEnvelope(KIN, {"max_tip_sped": 0.1})
+
+
+# -- the batched envelope (what every make_controller controller is wrapped in) -------------------
+import torch  # noqa: E402
+
+from dvrk_radioguide.safety import (STATUS_CLIPPED, STATUS_OK, STATUS_REFUSED,  # noqa: E402
+                                    BatchedSafetyEnvelope, load_safety_config)
+from dvrk_radioguide.sim import default_kinematics  # noqa: E402
+
+BKIN = default_kinematics(torch.float64, "cpu")
+
+
+def make_batched(n, **section):
+    env = BatchedSafetyEnvelope(BKIN, n, section or None, control_period_s=0.1)
+    tip, axis = KIN.probe_tip_axis(START)
+    env.set_box(np.tile(tip, (n, 1)), np.tile(axis, (n, 1)))
+    return env
+
+
+def test_shipped_config_is_the_schema_default():
+    from dvrk_radioguide.safety import SAFETY_SCHEMA
+
+    assert load_safety_config() == {k: f.default for k, f in SAFETY_SCHEMA.items()}
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(offsets=st.lists(joint_offsets, min_size=1, max_size=6),
+       commands=st.lists(st.lists(any_float, min_size=6, max_size=6), min_size=6, max_size=6),
+       tight=st.booleans())
+def test_batched_filter_emits_only_acceptable_commands_and_agrees_with_the_single_arm_one(offsets, commands, tight):
+    n = len(offsets)
+    section = dict(max_tip_speed_m_s=0.02, box_side_m=0.05) if tight else {}
+    single = make_envelope(**section)
+    batched = make_batched(n, **section)
+    q_cur = np.clip(START + np.asarray(offsets) * [1, 1, 0.1, 1, 1, 1], single.lower, single.upper)
+    cmd = np.asarray(commands[:n], dtype=float)
+    hold = q_cur + 1e-3
+    q_out, status = batched.filter(torch.as_tensor(q_cur), torch.as_tensor(cmd), torch.as_tensor(hold))
+    q_out, status = q_out.numpy(), status.numpy()
+    for i in range(n):
+        ref, verdict = single.filter(q_cur[i], cmd[i])
+        if status[i] == STATUS_REFUSED:
+            assert np.array_equal(q_out[i], hold[i])  # refused: the arm holds its last setpoint
+            assert ref is None
+        else:
+            assert single.acceptable(q_cur[i], q_out[i]), (q_cur[i], cmd[i], q_out[i])
+            assert ref is not None and np.allclose(ref, q_out[i], atol=1e-9)
+            assert (status[i] == STATUS_CLIPPED) == (verdict.status == "clipped")
+
+
+def test_batched_filter_passes_small_commands_unchanged_and_counts():
+    env = make_batched(2)
+    cur = torch.as_tensor(np.stack([START, START]))
+    cmd = cur + torch.tensor([0.01, -0.01, 0.002, 0.05, 0.02, -0.02], dtype=torch.float64)
+    cmd[1, 0] = np.nan
+    q, status = env.filter(cur, cmd, cur)
+    assert status.tolist() == [STATUS_OK, STATUS_REFUSED]
+    assert torch.equal(q[0], cmd[0]) and torch.equal(q[1], cur[1])
+    assert env.counts == {"ok": 1, "clipped": 0, "refused": 1}
+
+
+def test_every_controller_is_behind_the_envelope_and_a_refused_arm_stops():
+    from dvrk_radioguide.controller import Observation
+    from dvrk_radioguide.counting_noise import NoiseModel
+    from dvrk_radioguide.modes import EnvelopedController, make_controller
+    from dvrk_radioguide.probe_model import ProbeParams
+
+    ctrl = make_controller("scan", 2, BKIN, ProbeParams(), NoiseModel("paper"))
+    assert isinstance(ctrl, EnvelopedController) and ctrl.mode == "scan"
+    q = torch.as_tensor(np.stack([START, START]))
+    tip, axis = BKIN.probe_tip_axis(q)
+    obs = Observation(q, torch.zeros_like(q), tip, axis, torch.ones(2, dtype=torch.float64),
+                      torch.ones(2, dtype=torch.float64), torch.zeros(2, dtype=torch.long))
+    ctrl.reset(obs)
+    first = ctrl.act(obs)
+    assert not bool(first.done.any())
+    # Arm 1's measured joints jump outside the limit margin: its command is refused, it holds
+    # and is done (never localised); arm 0 goes on.
+    bad_q = q.clone()
+    bad_q[1, 0] = float(psm_model.JOINT_UPPER[0])
+    tip, axis = BKIN.probe_tip_axis(bad_q)
+    obs2 = obs._replace(q=bad_q, tip=tip, axis=axis, step=torch.ones(2, dtype=torch.long))
+    second = ctrl.act(obs2)
+    assert second.done.tolist() == [False, True] and not bool(second.localized[1])
+    assert torch.equal(second.q_setpoint[1], first.q_setpoint[1])
+    assert ctrl.refused.tolist() == [False, True]

@@ -6,7 +6,8 @@ faults. Kinematics from the package's URDF through KDL: ``measured_cp`` is the i
 jaw-tip frame (``<arm>_base`` = base transform * chain), as on the real arm; the probe tip is
 never computed here.
 
-Parameters (private): ``arm`` (PSM1), ``rate`` (100 Hz), ``config`` (config/mock_psm.yaml),
+Parameters (private): ``arm`` (PSM1), ``rate`` (100 Hz), ``aux_rate`` (default ``rate``: the
+rate of jaw/*, setpoint_cp, local/* and measured_cv; lower it for a 1 kHz load test), ``config`` (config/mock_psm.yaml),
 ``initial_jp`` (6 values, default all 0: insertion retracted), ``base_xyz``/``base_rpy`` (the
 ``<arm>_base`` to RCM transform, default identity), ``joint_names`` (``2.2`` or ``2.3``),
 ``catch_up`` (default: the value of ``/use_sim_time``: step the joint model once per 1/rate
@@ -20,7 +21,15 @@ start on the node's clock, start being the stamp of the latched start-up operati
 ``fault/fault_at`` (FAULT with an error text), ``fault/joint_noise_std`` (rad or m added to
 measured_js; measured_cp is the FK of the noisy joints, as on the real arm), ``fault/nan_at``
 (one measured_js sample whose positions are NaN; that tick's measured_cp stays finite).
+
+Faults can also be injected while running, to hit a chosen phase of a client's run: publish one
+of ``FAULT_COMMANDS`` on ``~fault/inject`` (std_msgs/String, e.g. ``rostopic pub -1
+/mock_psm/fault/inject std_msgs/String "fault"``); each injection is announced on the latched
+``~fault/onset`` (String, JSON ``{"kind", "t"}`` with ``t`` the ROS time it took effect), so a
+test can measure a client's reaction from it. ``resume`` clears every injected fault except
+FAULT, which is left for the operator to recover as on the console (disable, enable, home).
 """
+import json
 import threading
 
 import numpy as np
@@ -38,6 +47,21 @@ from ..operating_state import ERROR, OPERATING_STATE, STATUS, WARNING
 from ..urdf_kdl import pose_matrix
 from .arm_client import pose_to_matrix
 from .crtk import OperatingState, StringStamped
+
+
+#: What ``~fault/inject`` accepts: name -> what it does.
+FAULT_COMMANDS = {
+    "stop_publishing": "the periodic topics go silent (measured_js, measured_cp, ...)",
+    "stop_measured_cp": "measured_cp (and local/measured_cp) go silent, measured_js goes on",
+    "fault": "the arm goes to FAULT with an error text",
+    "nan": "one measured_js sample with NaN positions",
+    "nan_persist": "every measured_js sample has NaN positions",
+    "wrong_names": "measured_js carries joint names that are not the PSM's",
+    "short": "measured_js carries 5 positions",
+    "time_backwards": "measured_js stamps run backwards",
+    "noise": "'noise <std>': add Gaussian noise of <std> (rad or m) to measured_js",
+    "resume": "clear every injected fault except FAULT",
+}
 
 
 def matrix_to_pose(m, pose):
@@ -77,6 +101,14 @@ class MockPsmNode(object):
         self.rate = float(rospy.get_param("~rate", psm_model.PUBLISH_RATE_HZ))
         if not 1.0 <= self.rate <= 5000.0:
             raise ValueError("~rate must be within 1..5000 Hz, got %r" % self.rate)
+        # The topics a client seldom needs (jaw, setpoint_cp, local/*, measured_cv) go out every
+        # ``aux_every``-th tick: at ~aux_rate (default ~rate). A 1 kHz load test keeps measured_js,
+        # setpoint_js and measured_cp at the full rate without the mock starving on the rest.
+        aux_rate = float(rospy.get_param("~aux_rate", self.rate))
+        if not 1.0 <= aux_rate <= self.rate:
+            raise ValueError("~aux_rate must be within 1..~rate Hz, got %r" % aux_rate)
+        self.aux_every = max(int(round(self.rate / aux_rate)), 1)
+        self._tick_count = 0
         config_path = rospy.get_param("~config", cfg.package_file("config", "mock_psm.yaml"))
         section = cfg.load_config(config_path, {"joint_model": JOINT_MODEL_SCHEMA})["joint_model"]
         section = dict(section, dt=1.0 / self.rate)  # one model tick per published sample
@@ -136,6 +168,38 @@ class MockPsmNode(object):
             rospy.Subscriber(ns + "free", Empty, self._on_free, queue_size=5),
         ]
         self.servo_count = 0
+        self.injected = set()        # faults from ~fault/inject that are on
+        self._backwards_stamp = None
+        self.pub_onset = rospy.Publisher("~fault/onset", String, queue_size=5, latch=True)
+        self.subs.append(rospy.Subscriber("~fault/inject", String, self._on_inject, queue_size=10))
+
+    def _on_inject(self, msg):
+        words = msg.data.strip().split()
+        kind = words[0] if words else ""
+        if kind not in FAULT_COMMANDS:
+            rospy.logwarn("mock_psm: ~fault/inject: unknown fault %r; known: %s" % (msg.data, ", ".join(FAULT_COMMANDS)))
+            return
+        with self.lock:
+            now = self._now()
+            if kind == "resume":
+                self.injected.clear()
+                self.noise_std = 0.0
+                self._backwards_stamp = None
+            elif kind == "fault":
+                self._publish_events(self.mock.inject_fault("fault injected on ~fault/inject", now))
+            elif kind == "nan":
+                self.nan_at = now
+            elif kind == "noise":
+                try:
+                    self.noise_std = float(words[1])
+                except (IndexError, ValueError):
+                    rospy.logwarn("mock_psm: ~fault/inject: 'noise' needs a standard deviation, e.g. 'noise 0.001'")
+                    return
+            else:
+                self.injected.add(kind)
+            onset = rospy.get_rostime().to_sec()
+        rospy.logwarn("mock_psm: fault injection: %s (%s)" % (msg.data.strip(), FAULT_COMMANDS[kind]))
+        self.pub_onset.publish(String(json.dumps({"kind": msg.data.strip(), "t": onset})))
 
     # -- helpers ------------------------------------------------------------------------------
     def _now(self):
@@ -242,6 +306,8 @@ class MockPsmNode(object):
     # -- the loop -----------------------------------------------------------------------------
     def _publish_state(self, now):
         stamp = rospy.get_rostime()
+        self._tick_count += 1
+        aux = self._tick_count % self.aux_every == 0
         q, v, sp = self.mock.position, self.mock.velocity, self.mock.setpoint
         measured = q.copy()
         if self.noise_std > 0:
@@ -250,6 +316,8 @@ class MockPsmNode(object):
             measured[:] = np.nan
             self.nan_at = -1.0
             rospy.logwarn("mock_psm: fault injection: one NaN measured_js sample")
+        if "nan_persist" in self.injected:
+            measured[:] = np.nan
         for topic, pos, vel in (("measured_js", measured, v), ("setpoint_js", sp, None)):
             msg = JointState()
             msg.header.stamp = stamp
@@ -258,8 +326,10 @@ class MockPsmNode(object):
             if vel is not None:
                 msg.velocity = vel.tolist()
                 msg.effort = [0.0] * 6
+            if topic == "measured_js":
+                self._corrupt_measured_js(msg)
             self.pub[topic].publish(msg)
-        for topic in ("jaw/measured_js", "jaw/setpoint_js"):
+        for topic in ("jaw/measured_js", "jaw/setpoint_js") if aux else ():
             msg = JointState()
             msg.header.stamp = stamp
             msg.name = [psm_model.JAW_JOINT_NAME]
@@ -270,27 +340,48 @@ class MockPsmNode(object):
         local_true = self.kinematics.fk_jaw(q)
         noisy = self.noise_std > 0 and np.all(np.isfinite(measured))
         local_measured = self.kinematics.fk_jaw(measured) if noisy else local_true
-        local_setpoint = self.kinematics.fk_jaw(sp)
-        for topic, local in (("measured_cp", local_measured), ("setpoint_cp", local_setpoint)):
-            for prefix, m, frame in (("", self.base @ local, "%s_base" % self.arm),
-                                     ("local/", local, "%s_RCM" % self.arm)):
+        cartesian = [("measured_cp", local_measured)]
+        if aux:
+            cartesian.append(("setpoint_cp", self.kinematics.fk_jaw(sp)))
+        for topic, local in cartesian:
+            if topic == "measured_cp" and "stop_measured_cp" in self.injected:
+                continue
+            frames = [("", self.base @ local, "%s_base" % self.arm)]
+            if aux:
+                frames.append(("local/", local, "%s_RCM" % self.arm))
+            for prefix, m, frame in frames:
                 msg = PoseStamped()
                 msg.header.stamp = stamp
                 msg.header.frame_id = frame
                 matrix_to_pose(m, msg.pose)
                 self.pub[prefix + topic].publish(msg)
         pose = self.base @ local_true  # measured_cv from the joint model's motion, not differenced noise
+        if not aux:
+            return
         twist = TwistStamped()
         twist.header.stamp = stamp
         twist.header.frame_id = "%s_base" % self.arm
         if self.prev_pose is not None:
-            dt = 1.0 / self.rate
+            dt = self.aux_every / self.rate
             lin = (pose[:3, 3] - self.prev_pose[:3, 3]) / dt
             ang = self.prev_pose[:3, :3] @ rotation_log(self.prev_pose[:3, :3].T @ pose[:3, :3]) / dt
             twist.twist.linear.x, twist.twist.linear.y, twist.twist.linear.z = lin.tolist()
             twist.twist.angular.x, twist.twist.angular.y, twist.twist.angular.z = ang.tolist()
         self.prev_pose = pose
         self.pub["measured_cv"].publish(twist)
+
+    def _corrupt_measured_js(self, msg):
+        """The injected measured_js faults (names, length, stamps)."""
+        if "wrong_names" in self.injected:
+            msg.name = ["joint_%d" % i for i in range(len(msg.name))]
+        if "short" in self.injected:
+            msg.name, msg.position = msg.name[:5], msg.position[:5]
+            msg.velocity, msg.effort = msg.velocity[:5], msg.effort[:5]
+        if "time_backwards" in self.injected:
+            if self._backwards_stamp is None:
+                self._backwards_stamp = msg.header.stamp
+            self._backwards_stamp = self._backwards_stamp - rospy.Duration(1.0 / self.rate)
+            msg.header.stamp = self._backwards_stamp
 
     def spin(self):
         rate = rospy.Rate(self.rate)
@@ -321,7 +412,8 @@ class MockPsmNode(object):
                     self._publish_events(self.mock.tick(t_tick))
                 if self.catch_up:
                     self._model_time = model_time
-                stopped = self.stop_publishing_at >= 0 and now >= self.stop_publishing_at
+                stopped = (self.stop_publishing_at >= 0 and now >= self.stop_publishing_at) \
+                    or "stop_publishing" in self.injected
                 if self.mock.publishing and not stopped and ticks > 0:  # woke early: nothing new
                     self._publish_state(now)
             try:

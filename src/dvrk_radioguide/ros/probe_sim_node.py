@@ -11,12 +11,16 @@ Parameters: ``~arm`` (PSM1), ``~target`` ([x, y, z] m in the PSM base frame; may
 while running), ``~rate`` (10 Hz), ``~noise`` (none|paper|poisson, default from
 config/probe.yaml), ``~dwell_s`` (default 1/rate), ``~activity_scale``, ``~background_scale``,
 ``~seed``, ``~probe_config``, ``~kinematics_config``, ``~max_pose_age`` (0.5 s), and for fault
-injection ``~stop_at`` (stop publishing that many seconds after start; < 0: never).
+injection ``~stop_at`` (stop publishing that many seconds after start; < 0: never), or while
+running ``stop`` / ``resume`` on ``~fault/inject`` (std_msgs/String), announced on the latched
+``~fault/onset`` (JSON ``{"kind", "t"}``, ``t`` the ROS time it took effect).
 """
+import json
+
 import numpy as np
 import rospy
 from geometry_msgs.msg import PointStamped, PoseStamped
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, String
 
 from ..counting_noise import NoiseModel
 from ..kinematics import PsmKinematics
@@ -61,6 +65,9 @@ class ProbeSimNode(object):
         self.target = parse_target(rospy.get_param("~target"))
         self.max_pose_age = float(rospy.get_param("~max_pose_age", 0.5))
         self.stop_at = float(rospy.get_param("~stop_at", -1.0))
+        self.stopped_by_inject = False
+        self.pub_onset = rospy.Publisher("~fault/onset", String, queue_size=5, latch=True)
+        rospy.Subscriber("~fault/inject", String, self._on_inject, queue_size=10)
         self.pose = None
         self.pose_received = None
         self.pub_reading = rospy.Publisher(READING_TOPIC, ProbeReading, queue_size=10)
@@ -70,6 +77,15 @@ class ProbeSimNode(object):
         self._publish_truth()
         rospy.loginfo("gamma_probe_sim: arm %s, target %s m, %s, activity x%g",
                       self.arm, self.target.tolist(), noise.describe(), params.activity_scale)
+
+    def _on_inject(self, msg):
+        kind = msg.data.strip()
+        if kind not in ("stop", "resume"):
+            rospy.logwarn("gamma_probe_sim: ~fault/inject: unknown fault %r (stop, resume)" % kind)
+            return
+        self.stopped_by_inject = kind == "stop"
+        rospy.logwarn("gamma_probe_sim: fault injection: %s" % kind)
+        self.pub_onset.publish(String(json.dumps({"kind": kind, "t": rospy.get_rostime().to_sec()})))
 
     def _on_pose(self, msg):
         self.pose = pose_to_matrix(msg.pose)
@@ -102,7 +118,7 @@ class ProbeSimNode(object):
             if cycle % max(int(self.rate / 2), 1) == 0:
                 self._poll_target()
             now = rospy.get_rostime()
-            stopped = self.stop_at >= 0 and (now - start).to_sec() >= self.stop_at
+            stopped = (self.stop_at >= 0 and (now - start).to_sec() >= self.stop_at) or self.stopped_by_inject
             fresh = self.pose is not None and (now - self.pose_received).to_sec() <= self.max_pose_age
             if stopped:
                 rospy.logwarn_once("gamma_probe_sim: fault injection: no more readings (~stop_at)")
