@@ -39,6 +39,7 @@ import math
 import numpy as np
 
 from . import psm_model
+from .array_backend import strict_array_ops
 from .config import Field
 
 #: Defaults (see config/mock_psm.yaml for the reasons).
@@ -54,105 +55,8 @@ JOINT_MODEL_SCHEMA = {
 }
 
 
-class _NumpyOps(object):
-    """The few array operations the model needs, for numpy."""
-
-    name = "numpy"
-
-    @staticmethod
-    def matches(x):
-        return isinstance(x, np.ndarray)
-
-    @staticmethod
-    def like(values, ref):
-        return np.asarray(values, dtype=ref.dtype)
-
-    @staticmethod
-    def clip(x, lo, hi):
-        return np.minimum(np.maximum(x, lo), hi)
-
-    @staticmethod
-    def where(mask, a, b):
-        return np.where(mask, a, b)
-
-    @staticmethod
-    def is_float(x):
-        return np.issubdtype(x.dtype, np.floating)
-
-    @staticmethod
-    def all_finite(x):
-        return bool(np.isfinite(x).all())
-
-    @staticmethod
-    def copy(x):
-        return x.copy()
-
-    @staticmethod
-    def bool_zeros(shape, ref):
-        return np.zeros(shape, dtype=bool)
-
-    @staticmethod
-    def stack_repeat(x, n):
-        return np.repeat(x[None], n, axis=0)
-
-
-class _TorchOps(object):
-    """The same operations for torch (imported only when a tensor is seen)."""
-
-    name = "torch"
-
-    @staticmethod
-    def matches(x):
-        return type(x).__module__.split(".")[0] == "torch"
-
-    @staticmethod
-    def like(values, ref):
-        import torch
-
-        return torch.as_tensor(values, dtype=ref.dtype, device=ref.device)
-
-    @staticmethod
-    def clip(x, lo, hi):
-        import torch
-
-        return torch.minimum(torch.maximum(x, lo), hi)
-
-    @staticmethod
-    def where(mask, a, b):
-        import torch
-
-        return torch.where(mask, a, b)
-
-    @staticmethod
-    def is_float(x):
-        return x.is_floating_point()
-
-    @staticmethod
-    def all_finite(x):
-        import torch
-
-        return bool(torch.isfinite(x).all())
-
-    @staticmethod
-    def copy(x):
-        return x.clone()
-
-    @staticmethod
-    def bool_zeros(shape, ref):
-        import torch
-
-        return torch.zeros(shape, dtype=torch.bool, device=ref.device)
-
-    @staticmethod
-    def stack_repeat(x, n):
-        return x.unsqueeze(0).repeat(n, 1, 1)
-
-
 def _ops_for(x):
-    for ops in (_NumpyOps, _TorchOps):
-        if ops.matches(x):
-            return ops
-    raise TypeError("expected a numpy array or a torch tensor, got %s" % type(x).__name__)
+    return strict_array_ops(x)
 
 
 def _positive(name, value):

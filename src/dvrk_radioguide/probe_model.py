@@ -25,10 +25,10 @@ Edge cases, all continuous limits of the equations:
 import dataclasses
 import math
 import os
-import sys
 
 import numpy as np
 
+from dvrk_radioguide.array_backend import array_ops, is_torch  # noqa: F401 (is_torch: re-exported)
 from dvrk_radioguide.config import ConfigError, load_config, package_file
 
 #: config/probe.yaml: the probe model, the counting noise and the CPS Kalman filter.
@@ -39,143 +39,6 @@ HALF_PI = math.pi / 2.0
 
 class ProbeModelError(ValueError):
     """Probe model parameters or inputs that the model cannot use."""
-
-
-# --------------------------------------------------------------------------------------------
-# Backend shim
-
-
-class _NumpyOps(object):
-    """The handful of array operations the probe code needs, on numpy."""
-
-    name = "numpy"
-    sqrt = staticmethod(np.sqrt)
-    sin = staticmethod(np.sin)
-    cos = staticmethod(np.cos)
-    abs = staticmethod(np.abs)
-    atan2 = staticmethod(np.arctan2)
-    hypot = staticmethod(np.hypot)
-    where = staticmethod(np.where)
-    minimum = staticmethod(np.minimum)
-    maximum = staticmethod(np.maximum)
-
-    @staticmethod
-    def asarray(x, like=None):
-        x = np.asarray(x)
-        if x.dtype.kind != "f":
-            target = np.asarray(like).dtype if like is not None else np.dtype(np.float64)
-            x = x.astype(target if target.kind == "f" else np.float64)
-        return x
-
-    @staticmethod
-    def clip(x, low, high):
-        return np.clip(x, low, high)
-
-    @staticmethod
-    def sum(x, axis):
-        return np.sum(x, axis=axis)
-
-    @staticmethod
-    def cross(a, b):
-        return np.cross(a, b)
-
-    @staticmethod
-    def zeros_like(x):
-        return np.zeros_like(x)
-
-    @staticmethod
-    def all_finite(x):
-        return bool(np.all(np.isfinite(x)))
-
-    @staticmethod
-    def any_true(x):
-        return bool(np.any(x))
-
-
-class _TorchOps(object):
-    """The same operations on torch tensors (dtype and device follow the first tensor input)."""
-
-    name = "torch"
-
-    def __init__(self, torch, like):
-        self.torch = torch
-        self.dtype = like.dtype if like.is_floating_point() else torch.get_default_dtype()
-        self.device = like.device
-
-    def asarray(self, x, like=None):
-        return self.torch.as_tensor(x, dtype=self.dtype, device=self.device)
-
-    def sqrt(self, x):
-        return self.torch.sqrt(x)
-
-    def sin(self, x):
-        return self.torch.sin(x)
-
-    def cos(self, x):
-        return self.torch.cos(x)
-
-    def abs(self, x):
-        return self.torch.abs(x)
-
-    def atan2(self, y, x):
-        return self.torch.atan2(y, x)
-
-    # Python numbers stay numbers (no host-to-device copy per call on CUDA).
-    def hypot(self, x, y):
-        if not self.torch.is_tensor(y):
-            y = self.torch.full_like(x, y)
-        return self.torch.hypot(x, y)
-
-    def where(self, cond, a, b):
-        if not self.torch.is_tensor(a) and not self.torch.is_tensor(b):
-            a = self.torch.full_like(cond, a, dtype=self.dtype)
-        return self.torch.where(cond, a, b)
-
-    def minimum(self, a, b):
-        if not self.torch.is_tensor(b):
-            return self.torch.clamp(a, max=b)
-        return self.torch.minimum(self.asarray(a), b)
-
-    def maximum(self, a, b):
-        if not self.torch.is_tensor(b):
-            return self.torch.clamp(a, min=b)
-        return self.torch.maximum(self.asarray(a), b)
-
-    def clip(self, x, low, high):
-        return self.torch.clamp(x, low, high)
-
-    def sum(self, x, axis):
-        return self.torch.sum(x, dim=axis)
-
-    def cross(self, a, b):
-        a, b = self.torch.broadcast_tensors(a, b)
-        return self.torch.linalg.cross(a, b, dim=-1)
-
-    def zeros_like(self, x):
-        return self.torch.zeros_like(x)
-
-    def all_finite(self, x):
-        return bool(self.torch.isfinite(x).all())
-
-    def any_true(self, x):
-        return bool(self.torch.as_tensor(x).any())
-
-
-_NUMPY_OPS = _NumpyOps()
-
-
-def is_torch(x):
-    """True for a torch tensor (without importing torch when nobody else has)."""
-    torch = sys.modules.get("torch")
-    return torch is not None and isinstance(x, torch.Tensor)
-
-
-def array_ops(*xs):
-    """The backend for these inputs: torch if any is a tensor (on its dtype/device), else numpy."""
-    for x in xs:
-        if is_torch(x):
-            return _TorchOps(sys.modules["torch"], x)
-    return _NUMPY_OPS
 
 
 # --------------------------------------------------------------------------------------------
