@@ -77,8 +77,11 @@ rostest: workspace
 # The localisation node on the mock PSM, headless with auto_confirm; prints the run's summary and
 # record folder and exits 0 only when the run localised the source (roslaunch's status does not
 # carry the node's: scripts/run_demo.py reads the record's summary.json).
+# The demo binds to loopback and uses a master of its own on port 11351 (DEMO_MASTER_URI), so it
+# never joins a robot's master, even one running on this machine (docs/security.md).
+DEMO_MASTER_URI ?= http://127.0.0.1:11351
 demo: workspace
-	@source $(SETUP) && export ROS_HOSTNAME=localhost ROS_MASTER_URI=$${ROS_MASTER_URI:-http://localhost:11311} && \
+	@source $(SETUP) && unset ROS_HOSTNAME && export ROS_IP=127.0.0.1 ROS_MASTER_URI=$(DEMO_MASTER_URI) && \
 	  python3 $(ROOT)/scripts/run_demo.py $(ARGS)
 
 bench: workspace

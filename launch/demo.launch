@@ -6,8 +6,14 @@
      default), auto_confirm (answer every prompt yes: only on the mock), rate (decisions, Hz),
      rviz (open config/radioguide.rviz), record_dir, noise, sim_time + speed (simulated time,
      `speed` x real time), max_steps (0: the evaluation's caps), probe_rate (simulated probe
-     readings per second, default: rate). -->
+     readings per second, default: rate), dry_run (compute and publish, never command the arm). -->
 <launch>
+  <!-- Loopback only (docs/security.md): ROS 1 has no authentication, so the simulated bench is
+       reachable from this machine alone. ROS_HOSTNAME wins over ROS_IP, so both are set; the
+       master that roslaunch starts uses the caller's environment: export ROS_IP=127.0.0.1 and a
+       loopback ROS_MASTER_URI before roslaunch, as `make demo` does (docs/security.md). -->
+  <env name="ROS_IP" value="127.0.0.1"/>
+  <env name="ROS_HOSTNAME" value="127.0.0.1"/>
   <arg name="arm" default="PSM1"/>
   <arg name="target" default="0.02 0.01 -0.225"/>
   <arg name="mode" default=""/>
@@ -21,6 +27,7 @@
   <arg name="max_steps" default="0"/>
   <arg name="retract_mm" default="20.0"/>
   <arg name="probe_rate" default="$(arg rate)"/>
+  <arg name="dry_run" default="false"/>
   <include file="$(find dvrk_radioguide)/launch/sim_stack.launch">
     <arg name="arm" value="$(arg arm)"/>
     <arg name="target" value="$(arg target)"/>
@@ -38,6 +45,7 @@
     <param name="noise" value="$(arg noise)"/>
     <param name="max_steps" value="$(arg max_steps)"/>
     <param name="retract_mm" value="$(arg retract_mm)"/>
+    <param name="dry_run" value="$(arg dry_run)"/>
   </node>
   <node if="$(arg rviz)" pkg="rviz" type="rviz" name="rviz" args="-d $(find dvrk_radioguide)/config/radioguide.rviz"/>
 </launch>

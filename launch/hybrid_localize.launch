@@ -18,6 +18,7 @@
   <arg name="noise" default=""/>  <!-- the controller's belief: paper|poisson|none; empty: config/probe.yaml's (poisson is the honest one for a real probe) -->
   <arg name="retract_mm" default="20.0"/>
   <arg name="terminal" default=""/>
+  <arg name="dry_run" default="false"/>  <!-- compute and publish everything, never command the arm (it must be ENABLED and homed) -->
   <node pkg="dvrk_radioguide" type="hybrid_localize.py" name="hybrid_localize" output="screen" required="true"
         launch-prefix="$(arg terminal)">
     <param name="arm" value="$(arg arm)"/>
@@ -33,5 +34,6 @@
     <param if="$(eval noise != '')" name="noise" value="$(arg noise)"/>
     <param name="retract_mm" value="$(arg retract_mm)"/>
     <param name="auto_confirm" value="false"/>
+    <param name="dry_run" value="$(arg dry_run)"/>
   </node>
 </launch>

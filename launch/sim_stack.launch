@@ -4,6 +4,12 @@
      scripts/ros_evaluate.py and the rostests, which start the node once per episode.
      roslaunch dvrk_radioguide sim_stack.launch target:="0.02 0.01 -0.225" sim_time:=true speed:=3 -->
 <launch>
+  <!-- Loopback only (docs/security.md): ROS 1 has no authentication, so the simulated bench is
+       reachable from this machine alone. ROS_HOSTNAME wins over ROS_IP, so both are set; the
+       master that roslaunch starts uses the caller's environment: export ROS_IP=127.0.0.1 and a
+       loopback ROS_MASTER_URI before roslaunch, as `make demo` does (docs/security.md). -->
+  <env name="ROS_IP" value="127.0.0.1"/>
+  <env name="ROS_HOSTNAME" value="127.0.0.1"/>
   <arg name="arm" default="PSM1"/>
   <arg name="target" default="0.02 0.01 -0.225"/>
   <arg name="noise" default="paper"/>

@@ -276,7 +276,7 @@ def test_score_record_like_the_evaluation():
     assert not score_record(s, steps, target, [0, 0, -0.14], max_phase2_steps=0)["success"]
     capped = _summary(outcome="not_localized", abort_reason="step limit reached (...)")
     assert score_record(capped, steps, target, [0, 0, -0.14])["end_reason"] == END_CAP
-    aborted = _summary(outcome="aborted", abort_reason="FAULT")
+    aborted = _summary(outcome="aborted", abort_reason="FAULT", abort_kind="arm_state")
     assert score_record(aborted, steps, target, [0, 0, -0.14])["end_reason"] == END_FAULT
 
 
@@ -294,10 +294,11 @@ def test_report_png(tmp_path):
     with open(path, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     write_report(str(tmp_path / "empty.png"), StepLog().arrays(), [], dict(_summary(outcome="aborted",
-                                                                                    abort_reason="Ctrl+C")))
+                                                                                    abort_reason="Ctrl+C",
+                                                                                    abort_kind="operator")))
     assert os.path.getsize(str(tmp_path / "empty.png")) > 1000
 
 
 def test_format_summary_names_outcome_and_record():
-    text = format_summary(dict(_summary(outcome="aborted", abort_reason="Ctrl+C")), "/tmp/rec")
+    text = format_summary(dict(_summary(outcome="aborted", abort_reason="Ctrl+C", abort_kind="operator")), "/tmp/rec")
     assert "ABORTED (Ctrl+C)" in text and "/tmp/rec" in text and "(10.0, 0.0, -200.0) mm" in text

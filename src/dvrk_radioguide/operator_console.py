@@ -2,13 +2,18 @@
 
 ``Prompter.confirm(question)`` asks before anything moves and returns True (go on) or False
 (the operator said no). It raises ``OperatorAbort`` on Ctrl+C, Ctrl+D (end of input) or when
-``is_shutdown()`` turns true while waiting (rospy swallows KeyboardInterrupt, so it is checked
-after every answer). With ``auto_confirm`` every question is answered yes and printed as such.
+``is_shutdown()`` turns true while waiting. rospy's SIGINT handler swallows the
+KeyboardInterrupt, so a plain ``input()`` would go on blocking after Ctrl+C until Enter: the
+console is read with ``read_line`` instead, which polls stdin with ``select`` and checks
+``is_shutdown()`` between polls. With ``auto_confirm`` every question is answered yes and
+printed as such.
 
 Without a console (stdin closed or not a terminal, as under roslaunch) and without
 ``auto_confirm``, a prompt never reads stdin: it waits for an answer from ``remote()`` (the
 node's ``~confirm`` topic) or for shutdown, so the arm never moves on its own.
 """
+import os
+import select
 import sys
 import time
 
@@ -39,6 +44,37 @@ def stdin_is_console(stream=None):
         return False
 
 
+def read_line(prompt, is_shutdown=lambda: False, fd=None, out=None, poll_s=0.1):
+    """One line from the console (without its newline), interruptible.
+
+    Writes ``prompt`` to ``out`` (default sys.stdout), then polls ``fd`` (default stdin's) with
+    ``select`` every ``poll_s``: raises ``KeyboardInterrupt`` once ``is_shutdown()`` is true (a
+    Ctrl+C that rospy swallowed) and ``EOFError`` at end of input (Ctrl+D). Reads the file
+    descriptor unbuffered, so nothing typed is held back in a buffer that ``select`` cannot see;
+    whatever came after the first line in the same read is dropped: no answer is taken ahead of
+    the question it would answer.
+    """
+    fd = sys.stdin.fileno() if fd is None else fd
+    out = sys.stdout if out is None else out
+    out.write(prompt)
+    out.flush()
+    data = b""
+    while True:
+        if is_shutdown():
+            raise KeyboardInterrupt
+        ready, _, _ = select.select([fd], [], [], poll_s)
+        if not ready:
+            continue
+        chunk = os.read(fd, 1024)
+        if not chunk:
+            if data:
+                return data.decode(errors="replace").rstrip("\r\n")
+            raise EOFError
+        data += chunk
+        if b"\n" in data:
+            return data.split(b"\n", 1)[0].decode(errors="replace").rstrip("\r")
+
+
 class Prompter(object):
     """Yes/no prompts for the node. ``input_fn`` reads a line (raises EOFError at end of input),
     ``print_fn`` prints, ``is_shutdown`` tells when to stop waiting, ``console`` whether stdin
@@ -48,7 +84,7 @@ class Prompter(object):
     def __init__(self, auto_confirm=False, input_fn=None, print_fn=print, is_shutdown=lambda: False,
                  console=None, remote=lambda: None, sleep=time.sleep, waiting_note=None):
         self.auto_confirm = bool(auto_confirm)
-        self.input_fn = input if input_fn is None else input_fn
+        self.input_fn = (lambda prompt: read_line(prompt, self.is_shutdown)) if input_fn is None else input_fn
         self.print_fn = print_fn
         self.is_shutdown = is_shutdown
         self.console = stdin_is_console() if console is None else bool(console)

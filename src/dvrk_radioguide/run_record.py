@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 OUTCOMES = ("localized", "not_localized", "aborted")
 
 _NUM = (int, float)
@@ -30,6 +30,11 @@ SUMMARY_FIELDS = collections.OrderedDict([
     ("outcome", ("str", True, "localized (the controller's own stop rule declared the source found), "
                               "not_localized (step limit or controller done without declaring) or aborted")),
     ("abort_reason", ("str", False, "why the run was aborted or stopped early (None when localized)")),
+    ("abort_kind", ("str", False, "short code of an abort (ABORT_KINDS: stale_js, arm_state, envelope, "
+                                  "operator...), None when the run was not aborted")),
+    ("t_abort", ("float", False, "ROS time (s) at which the abort was decided, None when not aborted")),
+    ("t_last_command", ("float", False, "ROS time (s) of the last servo_jp/move_jp sent to the arm, None if none")),
+    ("dry_run", ("bool", True, "~dry_run: everything computed and published, nothing commanded to the arm")),
     ("phase1_steps", ("int", True, "control steps taken in Phase I (scan)")),
     ("phase2_steps", ("int", True, "control steps taken in Phase II (policy)")),
     ("steps", ("int", True, "all control steps that moved the arm")),
@@ -53,7 +58,36 @@ SUMMARY_FIELDS = collections.OrderedDict([
     ("registered_target", (_VEC, False, "target registered by touch (m, PSM base frame), None if not")),
     ("cycle_period", ("dict", False, "decision period statistics, ms: mean, std, p99, max, n")),
     ("decision_time", ("dict", False, "controller.act compute time, ms: mean, p99, max")),
+    ("safety", ("dict", False, "envelope counts: node_checked, node_clipped, node_refused (the node's last "
+                               "gate), setpoints_checked (per servo_jp), controller_ok/clipped/refused")),
+    ("rejected_js", ("dict", False, "measured_js samples rejected by the node, by reason (non_finite, "
+                                    "wrong_length, bad_names, time_backwards), and rejected_cp")),
     ("files", ("dict", True, "files of this record: bag, steps, report (names in the folder)")),
+])
+
+#: Keys added in schema version 2: a version-1 summary (older records) may lack them.
+ADDED_IN_V2 = {"abort_kind": None, "t_abort": None, "t_last_command": None, "dry_run": False, "safety": None,
+               "rejected_js": None}
+
+#: ``abort_kind`` codes: kind -> meaning (docs/localize_node.md, "Faults and aborts").
+ABORT_KINDS = collections.OrderedDict([
+    ("startup", "bad parameters or files at start-up (exit 2, nothing moved)"),
+    ("no_arm", "the arm namespace does not answer (exit 2)"),
+    ("no_probe", "no publisher of the probe readings (exit 2)"),
+    ("dry_run_not_ready", "dry run with an arm that is not ENABLED and homed (exit 2)"),
+    ("operator", "the operator stopped the run: no, Ctrl+C, Ctrl+D, shutdown (exit 3)"),
+    ("arm_state", "operating_state left ENABLED (FAULT, DISABLED, PAUSED) (exit 4)"),
+    ("not_homed", "is_homed went false (exit 4)"),
+    ("arm_error", "a new error text, or a warning that the arm is not ready (exit 4)"),
+    ("stale_js", "measured_js older than ~max_js_age (exit 4)"),
+    ("stale_cp", "measured_cp older than ~max_cp_age (exit 4)"),
+    ("stale_cps", "no probe reading for ~reading_timeout (exit 4)"),
+    ("bad_js", "measured_js rejected (NaN/inf, wrong length or names) persistently (exit 4)"),
+    ("time_backwards", "measured_js stamps going backwards, persistently (exit 4)"),
+    ("envelope", "the safety envelope refused a command (exit 4)"),
+    ("servo_jump", "a setpoint the arm could not follow within its PID tolerance (exit 4)"),
+    ("move_failed", "a move_jp/enable/home did not finish or did not arrive (exit 4)"),
+    ("internal", "an unexpected error in the node (exit 4)"),
 ])
 
 
@@ -113,8 +147,11 @@ def validate_summary(summary):
     unknown = sorted(set(summary) - set(SUMMARY_FIELDS))
     if unknown:
         raise RunRecordError("unknown summary key(s) %s" % unknown)
+    old = summary.get("schema_version") == 1
     for key, (kind, required, _) in SUMMARY_FIELDS.items():
         if key not in summary:
+            if old and key in ADDED_IN_V2:
+                continue
             raise RunRecordError("summary key %r is missing" % key)
         value = summary[key]
         if value is None:
@@ -126,6 +163,11 @@ def validate_summary(summary):
         raise RunRecordError("outcome must be one of %s, got %r" % (list(OUTCOMES), summary["outcome"]))
     if summary["outcome"] != "localized" and not summary["abort_reason"]:
         raise RunRecordError("outcome %r needs an abort_reason" % summary["outcome"])
+    kind = summary.get("abort_kind")
+    if kind is not None and kind not in ABORT_KINDS:
+        raise RunRecordError("abort_kind must be one of %s, got %r" % (list(ABORT_KINDS), kind))
+    if summary["outcome"] == "aborted" and not old and kind is None:
+        raise RunRecordError("an aborted run needs an abort_kind")
     return summary
 
 
@@ -148,6 +190,9 @@ def make_summary(**values):
     """A validated summary dict in schema order (numpy values converted, schema_version set)."""
     values = dict(values)
     values.setdefault("schema_version", SCHEMA_VERSION)
+    if values["schema_version"] != 1:
+        for key, default in ADDED_IN_V2.items():
+            values.setdefault(key, default)
     summary = collections.OrderedDict((k, _plain(values[k])) for k in SUMMARY_FIELDS if k in values)
     for k in values:
         if k not in SUMMARY_FIELDS:

@@ -9,10 +9,24 @@
 
 Waits use the order in which operating_state messages arrive, not their stamps, so that a
 robot whose clock is offset from ours (the dVRK often runs on another workstation) still
-works. Timeouts are wall-clock seconds. Every wait also returns early (False) on shutdown.
+works. Timeouts are wall-clock seconds. Every wait also returns early (False) on shutdown, and
+on FAULT (or DISABLED during a move).
+
+Fail-closed pieces the localisation node relies on:
+
+- every ``measured_js`` sample is checked (``localize_tools.JointStateValidator``: finite, six
+  positions, the PSM's names, stamps not going backwards); a rejected one is counted with its
+  reason and never becomes the latest; ``measured_cp`` samples must be finite;
+- ``commands=False`` (the node's ``~dry_run``) creates no command publisher at all: every
+  command method raises ``CommandsDisabled``;
+- ``guard(previous_setpoint, q)`` is asked before every ``servo_jp``; a reason (not None) raises
+  ``CommandRefused`` and nothing is published;
+- every publisher is under ``/<arm>/`` (checked when it is made), so the client commands only
+  its own arm.
 """
 import threading
 import time
+import warnings
 
 import numpy as np
 import rospy
@@ -20,12 +34,27 @@ from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
+from std_msgs.msg import Empty
+
 from .. import psm_model
+from ..localize_tools import JointStateValidator, arm_topic, check_arm_name
 from .crtk import OperatingState, StringStamped
 
 
 class StaleData(RuntimeError):
     """A measurement is missing or older than the caller accepts."""
+
+
+class CommandsDisabled(RuntimeError):
+    """A command was asked of a client made with ``commands=False`` (a dry run): nothing was sent."""
+
+
+class CommandRefused(RuntimeError):
+    """The ``guard`` refused a setpoint: nothing was sent. ``reason`` says why."""
+
+    def __init__(self, reason):
+        super(CommandRefused, self).__init__(reason)
+        self.reason = reason
 
 
 def pose_to_matrix(pose):
@@ -67,11 +96,15 @@ class MoveHandle(object):
 class ArmClient(object):
     """One arm (``PSM1``...) of a dVRK 2.2 console, or of the mock PSM."""
 
-    def __init__(self, arm="PSM1", expected_interval=0.01, on_command=None, cartesian=True):
-        self.arm = arm.strip("/")
+    def __init__(self, arm="PSM1", expected_interval=0.01, on_command=None, cartesian=True, commands=True,
+                 guard=None, measured_cp=None):
+        self.arm = check_arm_name(arm)
         self.expected_interval = expected_interval
         #: Called as ``on_command(topic, msg)`` after each command is published (e.g. to record it).
         self.on_command = on_command
+        #: ``guard(previous_servo_setpoint or None, q) -> reason or None``, asked before each servo_jp.
+        self.guard = guard
+        self.commands_enabled = bool(commands)
         self._lock = threading.Condition()
         self._latest = {}
         # (arrival index, state, is_homed, is_busy) of every operating_state message
@@ -79,23 +112,51 @@ class ArmClient(object):
         self._state_count = 0
         self.warnings = []
         self.errors = []
+        self.text_counts = {"warning": 0, "error": 0}  # monotonic: texts ever received
+        self.js_validator = JointStateValidator()
+        self.rejected_cp = 0
+        self.last_servo_setpoint = None
+        #: ROS time (s) of the last servo_jp / move_jp published, and of the last state_command.
+        self.t_last_motion = None
+        self.t_last_state_command = None
+        self.sent = {"servo_jp": 0, "move_jp": 0, "state_command": 0, "hold": 0}
+        self._pubs = {}
+        if self.commands_enabled:
+            self._pubs = {
+                "state_command": rospy.Publisher(arm_topic(self.arm, "state_command"), StringStamped, queue_size=10,
+                                                 latch=True),
+                "servo_jp": rospy.Publisher(arm_topic(self.arm, "servo_jp"), JointState, queue_size=10),
+                "move_jp": rospy.Publisher(arm_topic(self.arm, "move_jp"), JointState, queue_size=10),
+            }
+            # Synchronous (no queue): hold is sent from a shutdown hook, before the connections close.
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", SyntaxWarning)  # rospy's note on queue_size=None
+                self._pubs["hold"] = rospy.Publisher(arm_topic(self.arm, "hold"), Empty, queue_size=None)
+            for name in self.command_topics():
+                if not name.startswith("/%s/" % self.arm):  # never command another arm's namespace
+                    raise RuntimeError("ArmClient(%s) would publish on %s" % (self.arm, name))
         ns = "/" + self.arm + "/"
-        self._pub_state = rospy.Publisher(ns + "state_command", StringStamped, queue_size=10, latch=True)
-        self._pub_servo = rospy.Publisher(ns + "servo_jp", JointState, queue_size=10)
-        self._pub_move = rospy.Publisher(ns + "move_jp", JointState, queue_size=10)
         self._subs = [
             rospy.Subscriber(ns + "operating_state", OperatingState, self._on_state, queue_size=50),
-            rospy.Subscriber(ns + "measured_js", JointState, self._keep("measured_js"), queue_size=5),
+            rospy.Subscriber(ns + "measured_js", JointState, self._on_measured_js, queue_size=5),
             rospy.Subscriber(ns + "setpoint_js", JointState, self._keep("setpoint_js"), queue_size=5),
-            rospy.Subscriber(ns + "warning", String, self._on_text(self.warnings), queue_size=50),
-            rospy.Subscriber(ns + "error", String, self._on_text(self.errors), queue_size=50),
+            rospy.Subscriber(ns + "warning", String, self._on_text(self.warnings, "warning"), queue_size=50),
+            rospy.Subscriber(ns + "error", String, self._on_text(self.errors, "error"), queue_size=50),
         ]
-        if cartesian:  # ``cartesian=False`` saves two 100 Hz subscriptions for a joint-space client
-            self._subs += [
-                rospy.Subscriber(ns + "measured_cp", PoseStamped, self._keep("measured_cp"), queue_size=5),
-                rospy.Subscriber(ns + "local/measured_cp", PoseStamped, self._keep("local/measured_cp"),
-                                 queue_size=5),
-            ]
+        if cartesian or measured_cp:  # measured_cp only: ``cartesian=False, measured_cp=True``
+            self._subs.append(rospy.Subscriber(ns + "measured_cp", PoseStamped, self._on_measured_cp, queue_size=5))
+        if cartesian:  # ``cartesian=False`` saves the 100 Hz local/measured_cp for a joint-space client
+            self._subs.append(rospy.Subscriber(ns + "local/measured_cp", PoseStamped, self._keep("local/measured_cp"),
+                                               queue_size=5))
+
+    def command_topics(self):
+        """The resolved names of every topic this client publishes on (empty with commands=False)."""
+        return sorted(p.resolved_name for p in self._pubs.values())
+
+    def text_subscribers_connected(self):
+        """Whether the error and warning subscriptions have a publisher (latched texts then arrive)."""
+        return all(sub.get_num_connections() > 0 for sub in self._subs
+                   if sub.resolved_name.endswith(("/error", "/warning")))
 
     # -- callbacks -------------------------------------------------------------------------
     def _keep(self, name):
@@ -107,13 +168,72 @@ class ArmClient(object):
                 self._lock.notify_all()
         return callback
 
-    def _on_text(self, store):
+    def _on_measured_js(self, msg):
+        with self._lock:
+            q, rejection = self.js_validator.check(msg.name, msg.position, msg.header.stamp.to_sec())
+            if rejection is None:
+                latest = self._latest.setdefault("measured_js", _Latest())
+                latest.msg, latest.received, latest.q = msg, rospy.get_rostime(), q
+                latest.count += 1
+            self._lock.notify_all()
+
+    def _on_measured_cp(self, msg):
+        p, o = msg.pose.position, msg.pose.orientation
+        values = np.array([p.x, p.y, p.z, o.x, o.y, o.z, o.w], dtype=float)
+        with self._lock:
+            if not np.all(np.isfinite(values)) or not np.linalg.norm(values[3:]) > 0.5:
+                self.rejected_cp += 1
+                return
+            latest = self._latest.setdefault("measured_cp", _Latest())
+            latest.msg, latest.received = msg, rospy.get_rostime()
+            latest.count += 1
+            self._lock.notify_all()
+
+    def _on_text(self, store, kind):
         def callback(msg):
             with self._lock:
                 store.append(msg.data)
                 del store[:-100]
+                self.text_counts[kind] += 1
                 self._lock.notify_all()
         return callback
+
+    def text_mark(self):
+        """A mark for ``texts_since``: how many error and warning texts arrived so far."""
+        with self._lock:
+            return dict(self.text_counts)
+
+    def texts_since(self, mark):
+        """(errors, warnings) that arrived after ``mark`` (at most the last 100 of each)."""
+        with self._lock:
+            out = []
+            for kind, store in (("error", self.errors), ("warning", self.warnings)):
+                n = min(self.text_counts[kind] - mark.get(kind, 0), len(store))
+                out.append(list(store[len(store) - n:]) if n > 0 else [])
+            return tuple(out)
+
+    def received_at(self, name):
+        """ROS arrival time (s) of the last accepted ``name`` message (measured_js...), or None."""
+        with self._lock:
+            latest = self._latest.get(name)
+            return None if latest is None or latest.received is None else latest.received.to_sec()
+
+    def health(self):
+        """What the node's watchdog needs, read under one lock: a dict."""
+        with self._lock:
+            js, cp = self._latest.get("measured_js"), self._latest.get("measured_cp")
+            v = self.js_validator
+            return {"state": None if not self._states else tuple(self._states[-1][1:4]),
+                    "js_received": None if js is None else js.received.to_sec(),
+                    "cp_received": None if cp is None else cp.received.to_sec(),
+                    "js_consecutive": v.consecutive, "js_rejection": v.last_rejection}
+
+    def rejection_counts(self):
+        with self._lock:
+            out = dict(self.js_validator.counts)
+            out["rejected_cp"] = self.rejected_cp
+            out["accepted_js"] = self.js_validator.accepted
+            return out
 
     def _on_state(self, msg):
         with self._lock:
@@ -168,8 +288,8 @@ class ArmClient(object):
         if not result:
             # The arm answers, but our command topics may not be connected yet: a servo_jp or
             # move_jp published before the connection is made is lost without a word.
-            publishers = (("state_command", self._pub_state), ("servo_jp", self._pub_servo),
-                          ("move_jp", self._pub_move))
+            publishers = [(name, self._pubs[name]) for name in ("state_command", "servo_jp", "move_jp")
+                          if name in self._pubs]
             while any(p.get_num_connections() == 0 for _, p in publishers) and time.time() < deadline \
                     and not rospy.is_shutdown():
                 time.sleep(0.01)
@@ -178,34 +298,53 @@ class ArmClient(object):
         return result
 
     # -- commands --------------------------------------------------------------------------
+    def _publisher(self, name):
+        if not self.commands_enabled:
+            raise CommandsDisabled("%s: %s refused: this client was made with commands disabled (dry run)"
+                                   % (self.arm, name))
+        return self._pubs[name]
+
     def _command(self, name):
+        pub = self._publisher("state_command")
         with self._lock:
             generation = self._state_count
         msg = StringStamped()
         msg.header.stamp = rospy.get_rostime()
         msg.string = name
-        self._pub_state.publish(msg)
+        pub.publish(msg)
+        self.t_last_state_command = msg.header.stamp.to_sec()
         self._sent("state_command", msg)
         return generation
+
+    def hold(self):
+        """Ask the arm to stop where it is (CRTK ``hold``: ends a running move_jp)."""
+        pub = self._publisher("hold")
+        pub.publish(Empty())
+        self.sent["hold"] += 1
 
     def state_command(self, name):
         """Send any ``state_command`` string (enable, pause, resume...) without waiting."""
         self._command(name)
 
-    def _wait(self, predicate, timeout):
+    def _wait(self, predicate, timeout, fail=None):
         deadline = time.time() + timeout
         with self._lock:
             while not predicate():
                 remaining = deadline - time.time()
-                if remaining <= 0 or rospy.is_shutdown():
+                if remaining <= 0 or rospy.is_shutdown() or (fail is not None and fail()):
                     return False
                 self._lock.wait(min(remaining, 0.05))
             return True
 
+    def _failed_since(self, generation, states=("FAULT",)):
+        """A predicate: an operating_state in ``states`` arrived at or after ``generation``."""
+        return lambda: any(s[1] in states for s in self._states if s[0] >= generation)
+
     def enable(self, timeout=5.0):
-        """Ask for ENABLED and wait for it; False on timeout."""
-        self._command("enable")
-        return self._wait(lambda: bool(self._states) and self._states[-1][1] == "ENABLED", timeout)
+        """Ask for ENABLED and wait for it; False on timeout or FAULT."""
+        generation = self._command("enable")
+        return self._wait(lambda: bool(self._states) and self._states[-1][1] == "ENABLED", timeout,
+                          fail=self._failed_since(generation))
 
     def disable(self, timeout=5.0):
         self._command("disable")
@@ -233,28 +372,47 @@ class ArmClient(object):
             last = self._states[-1]
             return last[1] == "ENABLED" and last[2] and not last[3] and time.time() - last[4] >= settle
 
+        failed = self._failed_since(generation, ("FAULT", "DISABLED", "PAUSED"))
         while time.time() < deadline and not rospy.is_shutdown():
-            if self._wait(settled, min(0.05, max(deadline - time.time(), 0.0))):
+            if self._wait(settled, min(0.05, max(deadline - time.time(), 0.0)), fail=failed):
                 return True
+            with self._lock:
+                if failed():
+                    return False
         return False
 
     def move_jp(self, q):
         """Start an interpolated joint move; returns a handle whose ``wait()`` blocks."""
+        pub = self._publisher("move_jp")
         q = self._check_q(q)
         with self._lock:
             generation = self._state_count
         msg = self._joint_state(q)
-        self._pub_move.publish(msg)
+        pub.publish(msg)
+        self.t_last_motion = msg.header.stamp.to_sec()
+        self.last_servo_setpoint = None  # the next servo stream starts from wherever the move ends
         self._sent("move_jp", msg)
         return MoveHandle(self, generation)
 
     def servo_jp(self, q):
-        """Send a direct joint setpoint (it must be reachable within one servo tick)."""
-        msg = self._joint_state(self._check_q(q))
-        self._pub_servo.publish(msg)
+        """Send a direct joint setpoint (it must be reachable within one servo tick).
+
+        ``guard`` is asked first: a reason raises ``CommandRefused`` and nothing is sent.
+        """
+        pub = self._publisher("servo_jp")
+        q = self._check_q(q)
+        if self.guard is not None:
+            reason = self.guard(self.last_servo_setpoint, q)
+            if reason is not None:
+                raise CommandRefused(reason)
+        msg = self._joint_state(q)
+        pub.publish(msg)
+        self.t_last_motion = msg.header.stamp.to_sec()
+        self.last_servo_setpoint = q
         self._sent("servo_jp", msg)
 
     def _sent(self, name, msg):
+        self.sent[name] += 1
         if self.on_command is not None:
             self.on_command("/%s/%s" % (self.arm, name), msg)
 
@@ -269,7 +427,7 @@ class ArmClient(object):
                     return True
             return False
 
-        return self._wait(arrived, timeout)
+        return self._wait(arrived, timeout, fail=self._failed_since(generation, ("FAULT", "DISABLED", "PAUSED")))
 
     # -- measurements ------------------------------------------------------------------
     def _fresh(self, name, max_age):
@@ -284,8 +442,17 @@ class ArmClient(object):
         return latest.msg
 
     def measured_js(self, max_age=None):
-        """(position, velocity, stamp) in the dVRK joint order; 2.3 names accepted."""
-        msg = self._fresh("measured_js", self._age(max_age))
+        """(position, velocity, stamp) of the last accepted sample, in the dVRK joint order (2.3
+        names accepted). Rejected samples never count: with none accepted, or the last accepted
+        one too old, ``StaleData`` says why (with the last rejection's reason)."""
+        try:
+            msg = self._fresh("measured_js", self._age(max_age))
+        except StaleData as exc:
+            rejection = self.js_validator.last_rejection
+            if rejection is not None and self.js_validator.consecutive > 0:
+                raise StaleData("%s; the %d samples since were rejected: %s" % (
+                    exc, self.js_validator.consecutive, rejection[1]))
+            raise
         order = psm_model.joint_order(msg.name)
         position = np.asarray(msg.position, dtype=float)[order]
         velocity = np.asarray(msg.velocity, dtype=float)[order] if len(msg.velocity) == len(msg.name) else np.zeros(6)
