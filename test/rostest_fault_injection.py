@@ -43,8 +43,11 @@ PHASE_I, PHASE_II = "phase I (scan)", "phase II (policy)"
 # name, mode, where to inject (status state/phase, minimum step), (node, fault), expected exit
 # code, expected abort kinds (None: the run must end without an abort), reaction bound (s) from
 # the fault's onset to the last servo_jp the mock received.
-# Bounds: data older than max_js_age (0.1 s) must stop the commands within 3 control periods.
-STALE_BOUND = 0.1 + 3 * PERIOD
+# Bounds: data older than the node's age limit (~max_js_age / ~max_cp_age, 0.2 s on a wall clock)
+# must stop the commands within 3 control periods; a FAULT within 3 periods of its arrival; a
+# probe that stops within 2 (the decision in flight finishes its stream, then nothing moves).
+MAX_AGE = 0.2
+STALE_BOUND = MAX_AGE + 3 * PERIOD
 SCENARIOS = [
     ("p1_stop_publishing", "scan", ("running", PHASE_I, 5), ("mock", "stop_publishing"), 4,
      ("stale_js", "stale_cp"), STALE_BOUND),

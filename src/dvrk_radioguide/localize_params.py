@@ -61,6 +61,7 @@ PARAMS = collections.OrderedDict([
                                            "default 2 ms + 2 clock steps on simulated time)", 0.0, 1.0)),
     ("reading_topic", Param("str", "/gamma_probe/reading", "dvrk_radioguide/ProbeReading topic", None, None)),
     ("bag", Param("bool", True, "write run.bag", None, None)),
+    ("bag_joint_rate", Param("float", 100.0, "largest rate (Hz) of the measured_js samples run.bag keeps", 1.0, 10000.0)),
     ("print_every", Param("int", 1, "console line every k steps", 1, 1000000)),
 ])
 

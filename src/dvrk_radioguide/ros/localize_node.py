@@ -302,7 +302,8 @@ class LocalizeNode(object):
             for topic, kind in ((ns + "measured_js", JointState),
                                 (ns + "operating_state", OperatingState), (ns + "error", String),
                                 (ns + "warning", String)):
-                self._subs.append(rospy.Subscriber(topic, kind, self._bag_callback(topic), queue_size=50))
+                interval = 0.95 / p["bag_joint_rate"] if topic.endswith("measured_js") else 0.0
+                self._subs.append(rospy.Subscriber(topic, kind, self._bag_callback(topic, interval), queue_size=50))
         self.pub_status = rospy.Publisher("~status", String, queue_size=10, latch=True)
         self.pub_raw = rospy.Publisher("~cps_raw", Float64, queue_size=10)
         self.pub_filtered = rospy.Publisher("~cps_filtered", Float64, queue_size=10)
@@ -343,8 +344,17 @@ class LocalizeNode(object):
             value, self._remote_answer = self._remote_answer, None
         return value
 
-    def _bag_callback(self, topic):
+    def _bag_callback(self, topic, min_interval=0.0):
+        """Record ``topic``; with ``min_interval`` (s), a sample only that long after the last kept
+        (a 1 kHz measured_js would otherwise cost the control loop its CPU; ~bag_joint_rate)."""
+        last = [None]
+
         def callback(msg):
+            if min_interval > 0.0:
+                now = time.monotonic()
+                if last[0] is not None and now - last[0] < min_interval:
+                    return
+                last[0] = now
             self.bag.write(topic, msg)
         return callback
 
