@@ -1,10 +1,13 @@
 #!/usr/bin/env python3
 """Speed of the policy modes (figures only; no timed unit tests).
 
-1. One ``hybrid`` controller step (``Controller.act``) at batch size 1 with the shipped policy,
-   p50 and p99, separately for ordinary steps (scan grid steps and policy steps without a refit)
-   and for the steps that end a scan round or refit the estimate (the heavy ones). Measured over
-   ``--episodes`` simulated episodes at sigma 50 mm, paper noise.
+1. One ``hybrid`` controller step (``Controller.act``, behind the safety envelope) at batch size
+   1 with the shipped policy, p50 and p99: over all steps, for ordinary steps (scan grid steps
+   and policy steps without a refit) and for the heavy ones (a scan round's end: the next
+   round's 25 IK poses, or Phase I's fit; a Phase II refit). Measured over ``--episodes``
+   simulated episodes at sigma 50 mm, paper noise. Beside the times, the mean number of torch
+   operator calls per step of each kind (from torch's profiler, one episode): it does not
+   depend on the machine's load, and at batch 1 the time is mostly their dispatch.
 2. Simulator + controller + policy env-steps per second in the training environment
    (``TrainingEnv``, ``--envs`` arms, a few rollout steps with the shipped policy's mean action).
 3. Training wall time and full-table evaluation wall time: read from the policy's sidecar
@@ -57,9 +60,11 @@ def controller_step_times(episodes_n=8, sigma_mm=50.0, seed=0):
         ctrl.reset(obs)
         for _ in range(400):
             in_policy = bool(ctrl.in_phase2[0])
-            t0, c0 = time.perf_counter(), time.process_time()
+            c0 = time.process_time()
+            t0 = time.perf_counter()
             dec = ctrl.act(obs)
-            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            dt = time.perf_counter() - t0
+            dc = time.process_time() - c0
             is_heavy = bool(ctrl.last_refit[0] | ctrl.last_round_end[0])
             (heavy if is_heavy else ordinary).append((dt, in_policy))
             (heavy_cpu if is_heavy else ordinary_cpu).append((dc, in_policy))
@@ -68,6 +73,36 @@ def controller_step_times(episodes_n=8, sigma_mm=50.0, seed=0):
             q, cps, _ = sim.step(dec.q_setpoint)
             obs = builder.build(q, cps)
     return ordinary, heavy, ordinary_cpu, heavy_cpu
+
+
+def controller_step_ops(episodes_n=1, sigma_mm=50.0, seed=0):
+    """Mean torch operator calls (top-level, as dispatched from Python) per hybrid batch-1 step,
+    by kind: {'scan', 'policy', 'round_end', 'refit'} -> (steps, ops per step)."""
+    from torch.autograd import profiler
+
+    from dvrk_radioguide import modes
+
+    counts, steps = {}, {}
+    act = modes.EnvelopedController.act
+
+    def counted(self, obs):
+        in_policy = bool(self.inner.in_phase2[0])
+        with profiler.profile() as prof:
+            out = act(self, obs)
+        heavy = bool(self.last_refit[0] | self.last_round_end[0])
+        kind = ("refit" if in_policy else "round_end") if heavy else ("policy" if in_policy else "scan")
+        ops = sum(1 for e in prof.function_events if e.name.startswith("aten::")
+                  and (e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")))
+        counts[kind] = counts.get(kind, 0) + ops
+        steps[kind] = steps.get(kind, 0) + 1
+        return out
+
+    modes.EnvelopedController.act = counted
+    try:
+        controller_step_times(episodes_n, sigma_mm, seed)
+    finally:
+        modes.EnvelopedController.act = act
+    return {k: (steps[k], counts[k] / float(steps[k])) for k in steps}
 
 
 def training_steps_per_s(envs=256, steps=40, seed=0):
@@ -91,6 +126,8 @@ def training_steps_per_s(envs=256, steps=40, seed=0):
 def run(print_fn=print, episodes_n=8, envs=256, steps=120, table=None):
     out = {"threads": torch.get_num_threads(), "load_average": os.getloadavg()[0]}
     ordinary, heavy, ordinary_cpu, heavy_cpu = controller_step_times(episodes_n)
+    out["hybrid_step_all"] = _percentiles(ordinary + heavy)
+    out["hybrid_step_all_cpu"] = _percentiles(ordinary_cpu + heavy_cpu)
     out["hybrid_step_ordinary"] = _percentiles(ordinary)
     for tag, flag in (("scan", False), ("policy", True)):
         w = [v for v in ordinary if v[1] == flag]
@@ -99,12 +136,21 @@ def run(print_fn=print, episodes_n=8, envs=256, steps=120, table=None):
     out["hybrid_step_round_end_or_refit"] = _percentiles(heavy)
     out["hybrid_step_ordinary_cpu"] = _percentiles(ordinary_cpu)
     out["hybrid_step_round_end_or_refit_cpu"] = _percentiles(heavy_cpu)
-    for name in ("hybrid_step_ordinary", "hybrid_step_ordinary_scan", "hybrid_step_ordinary_policy",
-                 "hybrid_step_round_end_or_refit"):
+    for tag, flag in (("round_end", False), ("refit", True)):
+        w = [v for v in heavy if v[1] == flag]
+        c = [v for v in heavy_cpu if v[1] == flag]
+        out["hybrid_step_heavy_%s" % tag], out["hybrid_step_heavy_%s_cpu" % tag] = _percentiles(w), _percentiles(c)
+    for name in ("hybrid_step_all", "hybrid_step_ordinary", "hybrid_step_ordinary_scan", "hybrid_step_ordinary_policy",
+                 "hybrid_step_round_end_or_refit", "hybrid_step_heavy_round_end", "hybrid_step_heavy_refit"):
         r, c = out[name], out[name + "_cpu"]
         print_fn("hybrid act() at batch 1, %-24s n=%5d  wall p50 %.3f ms p99 %.3f ms | process CPU p50 %.3f ms p99 %.3f ms"
                  % (name.split("_", 2)[2].replace("_", " ") + ":", r["n"], r["p50_ms"] or float("nan"), r["p99_ms"] or float("nan"),
                     c["p50_ms"] or float("nan"), c["p99_ms"] or float("nan")))
+    ops = controller_step_ops(1)
+    out["hybrid_step_torch_ops"] = {k: v[1] for k, v in ops.items()}
+    print_fn("torch operator calls per step (one episode): " + ", ".join(
+        "%s %.0f (n=%d)" % (k.replace("_", " "), ops[k][1], ops[k][0]) for k in ("scan", "policy", "round_end", "refit")
+        if k in ops))
     sps, tps = training_steps_per_s(envs, steps)
     out["training_env_steps_per_s"] = sps
     out["training_phase2_transitions_per_s"] = tps

@@ -1,5 +1,6 @@
 """The Phase II policy: its file format, the observation shared by training and the robot node,
 the reward variants, and a small seeded evaluation of the shipped policy."""
+import json
 import math
 
 import pytest
@@ -52,6 +53,25 @@ def test_saved_policy_round_trips_with_weights_only(tmp_path, pcfg):
     assert torch.equal(policy.act(x), again.act(x))
     assert again.meta["note"] == "test"
     torch.load(path, map_location="cpu", weights_only=True)
+
+
+def test_metadata_is_stored_as_json_text_and_dict_files_still_load(tmp_path, pcfg):
+    # torch 1.13's weights-only unpickler reads no floats: the metadata goes in as one string
+    # (scripts/check_policy_old_torch.py runs the file under the old torch itself)
+    policy = make_policy(pcfg["observation"], pcfg["network"], seed=4)
+    path = str(tmp_path / "p.pt")
+    save_policy(policy, path)
+    raw = torch.load(path, map_location="cpu", weights_only=True)
+    assert set(raw) == {"state_dict", "meta"} and isinstance(raw["meta"], str)
+    assert json.loads(raw["meta"])["obs_size"] == policy.obs_size
+    old = str(tmp_path / "dict.pt")  # the earlier form: the metadata as a dict
+    torch.save({"state_dict": raw["state_dict"], "meta": json.loads(raw["meta"])}, old)
+    x = torch.randn(3, policy.obs_size, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(load_policy(old).act(x), load_policy(path).act(x))
+    raw["meta"] = "{not json"
+    torch.save(raw, old)
+    with pytest.raises(PolicyError, match="dict.pt.*not valid JSON"):
+        load_policy(old)
 
 
 def test_missing_and_corrupt_files_give_policy_error(tmp_path):

@@ -27,8 +27,9 @@ from collections import namedtuple
 
 import torch
 
+from .array_backend import array_ops
 from .config import Field
-from .probe_model import detection_geometry, expected_cps, expected_cps_dist_angle
+from .probe_model import angle_factor, detection_geometry, expected_cps, geometric_term
 
 #: Directions of the restarts (then normalised): a tetrahedron, its mirror (together the cube's
 #: corners), then the 6 axis directions.
@@ -108,7 +109,15 @@ class AngleModule(object):
         var = self.noise.variance(rate.clamp_min(self.background))
         return 1.0 / (var + self.cfg["sigma_floor_cps"] ** 2)
 
-    def _linearise(self, p_mm, s, tips, axes, unit_axes):
+    def _unit_rate(self, geometric, angular):
+        """``expected_cps_dist_angle`` for unit activity and no background from its two factors
+        (``geometric_term`` and ``angle_factor``), with that function's operations in its order,
+        so the result is the same to the bit; each factor is then evaluated once for the three
+        rates of a linearisation (test_fast_paths holds the two equal)."""
+        unit = self.unit
+        return unit.activity_scale * unit.c1 * geometric * angular + unit.background_scale * unit.c2
+
+    def _linearise(self, p_mm, s, tips, axes, unit_axes, tips_mm=None):
         """Unit-activity rates A (M, H) at sources ``p_mm`` (M, 3) and d pred / d (p, s) (M, H, 4).
 
         The model is the probe model's (A(d, alpha) = ``expected_cps_dist_angle``, geometry by
@@ -116,14 +125,19 @@ class AngleModule(object):
         one implementation, chained with the exact gradients of d = |v| and of the angle alpha
         between the axis u and v = source - tip: grad d = v/d, grad alpha = (cos(alpha) v/d - u) /
         (d sin(alpha)) (0 where sin(alpha) vanishes: f is flat inside the cone there).
+        ``tips_mm``: ``tips * 1e3`` when the caller has it already (a fit's iterations share it).
         """
         source_m = (p_mm * 1e-3).unsqueeze(1)
         d, alpha = detection_geometry(tips, axes, source_m, validate=False)
         hd, ha = self.cfg["fd_step_mm"], FD_STEP_RAD
-        a0 = expected_cps_dist_angle(d, alpha, self.unit, validate=False)
-        a_d = (expected_cps_dist_angle(d + hd, alpha, self.unit, validate=False) - a0) / hd
-        a_a = (expected_cps_dist_angle(d, alpha + ha, self.unit, validate=False) - a0) / ha
-        v = p_mm.unsqueeze(1) - tips * 1e3
+        # A(d, alpha), A(d + hd, alpha), A(d, alpha + ha): the geometric factor at d and the
+        # angle factor at alpha serve two rates each
+        ops = array_ops(d)
+        g0, f0 = geometric_term(d, self.unit, ops), angle_factor(alpha, self.unit, ops)
+        a0 = self._unit_rate(g0, f0)
+        a_d = (self._unit_rate(geometric_term(d + hd, self.unit, ops), f0) - a0) / hd
+        a_a = (self._unit_rate(g0, angle_factor(alpha + ha, self.unit, ops)) - a0) / ha
+        v = p_mm.unsqueeze(1) - (tips * 1e3 if tips_mm is None else tips_mm)
         vhat = v / d.clamp_min(1e-12).unsqueeze(-1)
         cos_a = torch.cos(alpha).unsqueeze(-1)
         sin_a = torch.sin(alpha)
@@ -193,7 +207,7 @@ class AngleModule(object):
         prior_w = 0.0 if cfg["activity_prior_rel_sigma"] <= 0 else 1.0 / (cfg["activity_prior_rel_sigma"] * self.s0) ** 2
 
         def linearise(p_, s_):
-            a0, jac_ = self._linearise(p_, s_, tips, axes, unit_axes)
+            a0, jac_ = self._linearise(p_, s_, tips, axes, unit_axes, tips_mm)
             pred_ = s_.unsqueeze(-1) * a0 + self.background
             return pred_, (cps - pred_) * mask, jac_ * mask.unsqueeze(-1)
 
@@ -220,6 +234,7 @@ class AngleModule(object):
             rep = lambda x: x.repeat_interleave(r + 1, dim=0)  # noqa: E731
             tips, axes, unit_axes, cps, mask = rep(tips), rep(axes), rep(unit_axes), rep(cps), rep(mask)
             s = rep(s)
+        tips_mm = tips * 1e3
         lam = torch.full((p.shape[0],), cfg["lambda0"], dtype=dt, device=dev)
         pred, err, jac = linearise(p, s)
         w = self._weights(pred)

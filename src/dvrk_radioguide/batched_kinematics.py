@@ -23,14 +23,19 @@ def _as_batch(value, shape_tail, what, dtype, device):
     return tensor
 
 
+_VEE_INDEX = torch.tensor([7, 2, 3])
+
+
 def _rotation_log(rot):
     """Rotation vectors (N, 3) of rotation matrices (N, 3, 3), accurate for small angles.
 
     Near a half turn the axis is poorly defined by the skew part; the vector then keeps the
     skew direction, so an IK step still moves away from it (and convergence is checked anyway).
     """
-    vee = 0.5 * torch.stack([rot[:, 2, 1] - rot[:, 1, 2], rot[:, 0, 2] - rot[:, 2, 0],
-                             rot[:, 1, 0] - rot[:, 0, 1]], dim=-1)
+    # the skew part's three entries, (2,1) - (1,2), (0,2) - (2,0), (1,0) - (0,1), by one
+    # subtraction and one gather (the same values as three subtractions, fewer torch calls)
+    skew = (rot - rot.transpose(1, 2)).reshape(rot.shape[0], 9)
+    vee = 0.5 * skew.index_select(1, _VEE_INDEX.to(rot.device))
     sin_angle = vee.norm(dim=-1)
     cos_angle = 0.5 * (rot[:, 0, 0] + rot[:, 1, 1] + rot[:, 2, 2] - 1.0)
     angle = torch.atan2(sin_angle, cos_angle)
@@ -76,6 +81,8 @@ class BatchedPsmKinematics(object):
         self._base = torch.as_tensor(frames[0], dtype=dtype, device=self.device)
         self._probe = torch.as_tensor(probe_transform, dtype=dtype, device=self.device)
         self._revolute = torch.tensor([k == psm_model.REVOLUTE for k in psm_model.JOINT_TYPES], device=self.device)
+        self._revolute_b = self._revolute.view(1, 6, 1)
+        self._revolute_f = self._revolute_b.to(dtype)
         self.lower = torch.as_tensor(psm_model.JOINT_LOWER, dtype=dtype, device=self.device)
         self.upper = torch.as_tensor(psm_model.JOINT_UPPER, dtype=dtype, device=self.device)
 
@@ -97,8 +104,10 @@ class BatchedPsmKinematics(object):
     def _factors(self, q):
         """The six joint factors (N, 6, 4, 4)."""
         features = torch.stack([torch.ones_like(q), torch.cos(q), torch.sin(q), q], dim=-1)
-        # einsum rather than a broadcast matmul: 10x faster on CPU at N = 4096 (measured).
-        return torch.einsum("njk,jkm->njm", features, self._coeffs).reshape(q.shape[0], 6, 4, 4)
+        # One bmm over the joints ((6, N, 4) x (6, 4, 16)): what einsum("njk,jkm->njm") runs
+        # inside, to the bit (test_fast_paths), without its set-up (3x faster at N = 1, 1.2x at
+        # N = 4096); a broadcast matmul is 10x slower on CPU at N = 4096 (measured).
+        return torch.bmm(features.transpose(0, 1), self._coeffs).transpose(0, 1).reshape(q.shape[0], 6, 4, 4)
 
     def _chain(self, q):
         """Jaw-tip poses (N, 4, 4) and the frames before each joint (list of six (N, 4, 4))."""
@@ -134,9 +143,8 @@ class BatchedPsmKinematics(object):
         axes = frames[:, :, :3, 2]
         origins = frames[:, :, :3, 3]
         tip = probe[:, :3, 3].unsqueeze(1)
-        linear = torch.where(self._revolute.view(1, 6, 1),
-                             torch.cross(axes, tip - origins, dim=-1), axes)
-        angular = axes * self._revolute.view(1, 6, 1).to(axes.dtype)
+        linear = torch.where(self._revolute_b, torch.cross(axes, tip - origins, dim=-1), axes)
+        angular = axes * self._revolute_f
         return probe, torch.cat([linear, angular], dim=-1).transpose(1, 2)
 
     def jacobian_probe(self, q):
@@ -161,11 +169,12 @@ class BatchedPsmKinematics(object):
         q = torch.max(torch.min(q, self.upper), self.lower)
         eye = torch.eye(6, dtype=self.dtype, device=self.device) * float(damping) ** 2
         target_rot = target[:, :3, :3]
+        target_pos = target[:, :3, 3]
         max_step = 0.5  # rad or m per iteration and joint: keeps far-off starts from jumping
         ok = torch.zeros(q.shape[0], dtype=torch.bool, device=self.device)
         for iteration in range(int(max_iters) + 1):
             pose, jac = self._probe_pose_jacobian(q)
-            err_pos = target[:, :3, 3] - pose[:, :3, 3]
+            err_pos = target_pos - pose[:, :3, 3]
             err_rot = _rotation_log(torch.matmul(target_rot, pose[:, :3, :3].transpose(1, 2)))
             ok = (err_pos.norm(dim=-1) <= pos_tol) & (err_rot.norm(dim=-1) <= rot_tol)
             if iteration == max_iters or bool(ok.all()):

@@ -25,9 +25,11 @@ Action: joint increments ``max_step * tanh(u)`` (per joint, ``action_max``), u f
 policy (the mean at evaluation and on the robot), added to the measured joints and clamped to
 the joint limits.
 
-File (``save_policy``/``load_policy``): ``torch.save`` of {"state_dict": tensors, "meta": JSON-like
-dict} with the zipfile format, so torch 1.13 and 2.x read it; loaded with ``weights_only=True``
-where the torch version has it.
+File (``save_policy``/``load_policy``): ``torch.save`` of {"state_dict": tensors, "meta": the
+metadata as a JSON string} with the zipfile format, so torch 1.13 and 2.x read it; loaded with
+``weights_only=True`` where the torch version has it (torch 1.13's weights-only unpickler reads
+no floats, hence the string; files with a metadata dict, written before, load on torch >= 2.0).
+``scripts/check_policy_old_torch.py`` compares the actions under another torch.
 """
 import json
 import math
@@ -36,6 +38,7 @@ import os
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from . import psm_model
 from .config import Field
@@ -259,7 +262,23 @@ class Policy(object):
         if x.dim() != 2 or x.shape[1] != self.obs_size:
             raise PolicyError("policy %s expects observations of size %d, got shape %s"
                               % (self.meta.get("path", "<memory>"), self.obs_size, tuple(x.shape)))
-        return self.model.mean(x)
+        return sequential_forward(self.model.actor, x)
+
+
+def sequential_forward(seq, x):
+    """``seq(x)`` for an ``nn.Sequential``, calling ``F.linear`` and ``torch.tanh`` for its Linear
+    and Tanh layers: the very functions those modules' ``forward`` calls (the same result, to the
+    bit), without the module-call machinery, which is most of the time of our small MLP at a
+    batch of one. Other layers (and modules with hooks) are called as modules."""
+    for layer in seq:
+        kind = type(layer)
+        if kind is nn.Linear and not layer._forward_hooks and not layer._forward_pre_hooks:
+            x = F.linear(x, layer.weight, layer.bias)
+        elif kind is nn.Tanh and not layer._forward_hooks and not layer._forward_pre_hooks:
+            x = torch.tanh(x)
+        else:
+            x = layer(x)
+    return x
 
 
 def make_policy(obs_config, network_config=None, seed=0):
@@ -292,7 +311,10 @@ def save_policy(policy, path, extra_meta=None):
     d = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(d):
         os.makedirs(d)
-    torch.save({"state_dict": state, "meta": _jsonable(meta)}, path, _use_new_zipfile_serialization=True)
+    # The metadata as one JSON string: torch 1.13's weights-only unpickler reads no floats (its
+    # BINFLOAT opcode came in torch 2.0), and a string it reads (load_policy takes both forms).
+    torch.save({"state_dict": state, "meta": json.dumps(_jsonable(meta), sort_keys=True)}, path,
+               _use_new_zipfile_serialization=True)
 
 
 def _torch_load(path):
@@ -315,6 +337,11 @@ def load_policy(path, expect_obs_size=None):
     if not isinstance(data, dict) or "state_dict" not in data or "meta" not in data:
         raise PolicyError("policy file %s does not hold a policy (state_dict + meta); %s" % (path, fix))
     meta = data["meta"]
+    if isinstance(meta, str):  # files written since the metadata became a JSON string
+        try:
+            meta = json.loads(meta)
+        except ValueError as exc:
+            raise PolicyError("policy file %s: its metadata is not valid JSON (%s); %s" % (path, exc, fix))
     try:
         obs_cfg = meta["observation"]
         size = int(meta["obs_size"])

@@ -36,7 +36,7 @@ from .config import Field, package_file
 from .controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Decision
 from .modes import ControllerError, PhaseOneController
 from .policy import PolicyError, PolicyObservation, load_policy
-from .scanner import ACTION_FINISH, implied_distance_mm
+from .scanner import ACTION_CONTINUE, ACTION_FINISH, implied_distance_mm
 
 _COMMON = {
     "policy_path": Field(str, "policies/hybrid_ppo.pt", "policy file (relative paths: the package root)"),
@@ -72,6 +72,11 @@ def policy_file(path):
         return first
     second = os.path.join(_SOURCE_ROOT, path)
     return second if os.path.exists(second) else first
+
+
+def _any(mask):
+    """``bool(mask.any())``, in one torch call where the mask has one element (a batch of one)."""
+    return bool(mask) if mask.numel() == 1 else bool(mask.any())
 
 
 class PolicyController(PhaseOneController):
@@ -111,6 +116,10 @@ class PolicyController(PhaseOneController):
         self._scan_q = None
         self.last_refit = zb()      # arms refitted (or given their first estimate) in the last prepare
         self.last_round_end = zb()  # arms at a scan round's end in the last prepare
+        self._need_any, self._need_of = False, None  # need.any() of the last prepare, and that need
+        # the phase codes as (N,) tensors, for command's torch.where (no per-cycle full_like)
+        self._phase_codes = {c: torch.full((n,), c, dtype=torch.long, device=self.device)
+                             for c in (PHASE_SCAN, PHASE_POLICY, PHASE_DONE)}
 
     # -- episodes ---------------------------------------------------------------------------------
 
@@ -167,24 +176,28 @@ class PolicyController(PhaseOneController):
         self.last_refit = torch.zeros_like(self.done)
         self.last_round_end = torch.zeros_like(self.done)
         self._scan_q = None
-        if self.use_scan and bool(scanning.any()):
+        if self.use_scan and _any(scanning):
             sc = self.scanner
             round_end = sc.observe(obs) & scanning
             self.last_round_end = round_end
-            action = sc.phase1_action(round_end)
-            finishing = round_end & (action == ACTION_FINISH)
-            if bool(finishing.any()):
-                idx = torch.nonzero(finishing).flatten()
-                self.estimate_after_round(idx, tip[idx])
-                self.last_refit[idx] = True
+            if _any(round_end):
+                action = sc.phase1_action(round_end)
+                finishing = round_end & (action == ACTION_FINISH)
+                if _any(finishing):
+                    idx = torch.nonzero(finishing).flatten()
+                    self.estimate_after_round(idx, tip[idx])
+                    self.last_refit[idx] = True
+            else:  # no round ends: every arm goes on with its grid (what phase1_action gives)
+                action = torch.full_like(sc.k, ACTION_CONTINUE)
+                finishing = torch.zeros_like(self.done)
             self._scan_q = sc.command(action)
             entering = finishing
         else:
             entering = torch.zeros_like(self.done)
-        if bool(phase2.any()):
+        if _any(phase2):
             self.history.append(obs.tip, obs.axis, obs.cps_raw, phase2)
             due = phase2 & (self.p2_steps % self.refit_every == 0) & (self.history.n_valid() >= self.angle.cfg["min_samples"])
-            if bool(due.any()):
+            if _any(due):
                 idx = torch.nonzero(due).flatten()
                 est = self.refit(idx, tip[idx], axis[idx])
                 self.last_refit[idx] = True
@@ -194,12 +207,14 @@ class PolicyController(PhaseOneController):
                 self.done[idx] = self.done[idx] | found
         self.features.update(obs)
         self.need = phase2 & ~self.done
-        if bool(self.need.any()):
+        self._need_any = need_any = _any(self.need)
+        self._need_of = self.need
+        if need_any:
             x = self.features.build(obs, self.estimate, self.has_estimate)
         else:  # no arm takes a policy action this cycle (all scanning or done): nothing to build
             x = torch.zeros(self.n, self.features.size)
         self.settle = torch.zeros_like(self.need)
-        if self.section["settle_distance_mm"] > 0 and bool(self.need.any()):
+        if self.section["settle_distance_mm"] > 0 and need_any:
             est = self._est
             rel = (est["source"] - tip).norm(dim=-1) * 1e3
             self.settle = self.need & self.has_estimate & est["ok"] & (est["sigma_mm"] <= self.section["settle_sigma_mm"]) \
@@ -215,9 +230,10 @@ class PolicyController(PhaseOneController):
         q = torch.as_tensor(self._obs.q, dtype=self.dtype, device=self.device)
         need = self.need
         setpoint = self.setpoint
-        if bool(need.any()):
+        need_any = self._need_any if self._need_of is need else _any(need)
+        if need_any:
             u = torch.as_tensor(u, dtype=self.dtype, device=self.device)
-            if bool(self.settle.any()):
+            if _any(self.settle):
                 # settle: the tip to the standoff point and the axis onto the estimate, in one
                 # bounded least-squares step (the observation's joint-step features)
                 o = self._settle_obs
@@ -228,9 +244,8 @@ class PolicyController(PhaseOneController):
         if self._scan_q is not None:
             setpoint = torch.where(scanning[:, None], self._scan_q, setpoint)
         self.setpoint = setpoint
-        phase = torch.full_like(self.steps, PHASE_DONE)
-        phase = torch.where(scanning, torch.full_like(phase, PHASE_SCAN), phase)
-        phase = torch.where(need, torch.full_like(phase, PHASE_POLICY), phase)
+        codes = self._phase_codes
+        phase = torch.where(need, codes[PHASE_POLICY], torch.where(scanning, codes[PHASE_SCAN], codes[PHASE_DONE]))
         self.steps = self.steps + (~self.done).to(self.steps.dtype)
         self.p2_steps = self.p2_steps + need.to(self.p2_steps.dtype)
         capped = need & (self.p2_steps >= self.max_phase2_steps)
@@ -244,7 +259,7 @@ class PolicyController(PhaseOneController):
         x, need = self.prepare(obs)
         if self.policy is None:
             raise ControllerError("this %s controller has no policy: feed actions with prepare()/command()" % self.mode)
-        u = self.policy.act(x) if bool(need.any()) else torch.zeros(self.n, 6)
+        u = self.policy.act(x) if self._need_any else torch.zeros(self.n, 6)
         return self.command(u)
 
 

@@ -245,6 +245,10 @@ class BatchedSafetyEnvelope(object):
         q_current = torch.as_tensor(q_current, dtype=self.lower.dtype, device=self.lower.device)
         q_command = torch.as_tensor(q_command, dtype=self.lower.dtype, device=self.lower.device)
         q_hold = q_current if q_hold is None else q_hold
+        if self.n == 1:
+            fast = self._filter_one(q_current, q_command, q_hold)
+            if fast is not None:
+                return fast
         finite = torch.isfinite(q_current).all(-1) & torch.isfinite(q_command).all(-1)
         cur = torch.where(finite.unsqueeze(-1), q_current, torch.zeros_like(q_current))
         cmd = torch.where(finite.unsqueeze(-1), q_command, cur)
@@ -275,3 +279,84 @@ class BatchedSafetyEnvelope(object):
         for code, name in STATUS_NAMES.items():
             self.counts[name] += int((status == code).sum())
         return q, status
+
+    # -- one arm (the robot node's batch of one) ------------------------------------------------
+
+    def _filter_one(self, q_current, q_command, q_hold):
+        """``filter`` for one float64 arm on the CPU, or None where the general path must run.
+
+        The same rules in the same order. The joint arithmetic (clamps, the step, its halvings)
+        is done on Python floats: IEEE doubles with the same exactly rounded operations as the
+        batched path's tensors, so the setpoint is that path's, bit for bit. The probe tips come
+        from the same torch forward kinematics (the current and the commanded pose in one call);
+        the speed and box tests read them as floats. A handful of torch calls instead of ~80:
+        most of an envelope cycle at N = 1 was per-call overhead. test_fast_paths holds the two
+        paths equal.
+        """
+        lower = self.lower
+        if lower.dtype != torch.float64 or lower.device.type != "cpu" or tuple(q_current.shape) != (1, 6) \
+                or tuple(q_command.shape) != (1, 6) or not torch.is_tensor(q_hold) \
+                or tuple(q_hold.shape) != (1, 6) or q_hold.dtype != torch.float64:
+            return None
+        low, high, max_step, has_box, bad_box, box = self._one_state()
+        cur = q_current.tolist()[0]
+        cmd = q_command.tolist()[0]
+        isfinite = math.isfinite
+        if not (all(isfinite(v) for v in cur) and all(isfinite(v) for v in cmd)) or bad_box \
+                or not all(lo - 1e-9 <= c <= hi + 1e-9 for c, lo, hi in zip(cur, low, high)):
+            return self._refused_one(q_hold)
+        # q = clamp(cmd, limits); step = clamp(q - cur, +-max_step) (finite values: min/max agree
+        # with torch.minimum/maximum)
+        step = [min(max(min(max(c, lo), hi) - u, -m), m) for c, u, lo, hi, m in zip(cmd, cur, low, high, max_step)]
+        clipped = any(abs(u + d - c) > 1e-12 for u, d, c in zip(cur, step, cmd))
+        first = [u + d for u, d in zip(cur, step)]
+        tips = self.kin.probe_tip_axis(torch.tensor([cur, first], dtype=torch.float64))[0].tolist()
+        tip_now = tips[0]
+        if has_box:
+            (ox, oy, oz), ((f00, f01, f02), (f10, f11, f12), (f20, f21, f22)) = box
+            c = self.cfg
+            side, above, below = c["box_side_m"] + 1e-9, -c["box_above_m"] - 1e-9, c["box_below_m"] + 1e-9
+
+            def in_box(tip):  # local = frame^T (tip - origin), the batched path's einsum
+                dx, dy, dz = tip[0] - ox, tip[1] - oy, tip[2] - oz
+                return abs(f00 * dx + f10 * dy + f20 * dz) <= side and abs(f01 * dx + f11 * dy + f21 * dz) <= side \
+                    and above <= f02 * dx + f12 * dy + f22 * dz <= below
+        else:
+            def in_box(tip):
+                return True
+        if not in_box(tip_now):
+            return self._refused_one(q_hold)
+        scale = 1.0
+        tip = tips[1]
+        tx, ty, tz = tip_now
+        for i in range(self.HALVINGS):
+            if i:
+                q = [u + scale * d for u, d in zip(cur, step)]
+                tip = self.kin.probe_tip_axis(torch.tensor([q], dtype=torch.float64))[0][0].tolist()
+            dx, dy, dz = tip[0] - tx, tip[1] - ty, tip[2] - tz
+            if not (math.sqrt(dx * dx + dy * dy + dz * dz) > self.max_tip_step or not in_box(tip)):
+                break
+            scale = 0.5 * scale
+        else:
+            return self._refused_one(q_hold)
+        clipped = clipped or scale < 1.0
+        q = [min(max(u + scale * d, lo), hi) for u, d, lo, hi in zip(cur, step, low, high)]
+        code = STATUS_CLIPPED if clipped else STATUS_OK
+        self.counts[STATUS_NAMES[code]] += 1
+        return torch.tensor([q], dtype=torch.float64), torch.tensor([code], dtype=torch.long)
+
+    def _one_state(self):
+        """The limits and arm 0's box as Python floats, read again only when a box tensor was
+        replaced or changed in place (set_box; tensor versions count in-place writes)."""
+        tensors = (self.lower, self.upper, self.max_step, self.has_box, self.bad_box, self.box_origin, self.box_frame)
+        key = tuple((id(t), t._version) for t in tensors)
+        cache = getattr(self, "_one_cache", None)
+        if cache is None or cache[0] != key:
+            state = (self.lower.tolist(), self.upper.tolist(), self.max_step.tolist(), bool(self.has_box[0]),
+                     bool(self.bad_box[0]), (self.box_origin[0].tolist(), self.box_frame[0].tolist()))
+            cache = self._one_cache = (key, state, tensors)  # (holding the tensors keeps their ids unique)
+        return cache[1]
+
+    def _refused_one(self, q_hold):
+        self.counts["refused"] += 1
+        return q_hold.clone(), torch.tensor([STATUS_REFUSED], dtype=torch.long)

@@ -90,6 +90,11 @@ def check_scanner_config(section):
     return section
 
 
+def _any(mask):
+    """``bool(mask.any())``, in one torch call where the mask has one element (a batch of one)."""
+    return bool(mask) if mask.numel() == 1 else bool(mask.any())
+
+
 def serpentine_order(g):
     """Flat cell indices (row-major) of a g x g grid in serpentine order."""
     order = []
@@ -196,6 +201,8 @@ class Scanner(object):
         self.active = zb(n)          # scanning now
         self.finished = zb(n)        # Phase I over for this arm (finish or hold)
         self.started = zb(n)         # reset at least once
+        self._all_started = False    # started.all(), once true (it stays true)
+        self._minus_one = torch.full((n,), -1, dtype=torch.long, device=dev)
         self.k = zl(n)               # next grid point to command, in visit order; g2 = round end
         self.rounds_done = zl(n)
         self.steps = zl(n)           # act/command calls since reset
@@ -297,6 +304,7 @@ class Scanner(object):
         self.active[idx] = True
         self.finished[idx] = False
         self.started[idx] = True
+        self._all_started = bool(self.started.all())
         self.setpoint[idx] = q
         self.rec_values[idx] = float("nan")
         self.rec_blurred[idx] = float("nan")
@@ -309,7 +317,7 @@ class Scanner(object):
         For those arms the round's blur, peak, edge flag and advance are computed here (see the
         ``last_*`` attributes), so the caller can decide on ``round_action`` before ``command``.
         """
-        if not bool(self.started.all()):
+        if not (self._all_started or bool(self.started.all())):
             raise ScannerError("Scanner.observe before reset for arm(s) %s"
                                % torch.nonzero(~self.started).flatten().tolist()[:10])
         active = self.active
@@ -322,9 +330,9 @@ class Scanner(object):
         fill = has & torch.isfinite(reading)  # a non-finite reading leaves the cell invalid
         self.grid_cps[rows, cell] = torch.where(fill, reading, self.grid_cps[rows, cell])
         self.grid_filled[rows, cell] = self.grid_filled[rows, cell] | fill
-        self.pending = torch.where(has, torch.full_like(self.pending, -1), self.pending)
+        self.pending = torch.where(has, self._minus_one, self.pending)
         round_end = active & (self.k >= self.g2)
-        if bool(round_end.any()):
+        if _any(round_end):
             self._finish_round(torch.nonzero(round_end).flatten())
         return round_end
 
@@ -370,7 +378,7 @@ class Scanner(object):
         # record
         r = self.rounds_done[idx]
         slot_ok = r < self.record_rounds
-        if bool(slot_ok.any()):
+        if _any(slot_ok):
             ri, rr = idx[slot_ok], r[slot_ok]
             self.rec_values[ri, rr] = torch.where(valid, values, torch.full_like(values, float("nan")))[slot_ok]
             self.rec_blurred[ri, rr] = torch.where(valid, blurred, torch.full_like(values, float("nan")))[slot_ok]
@@ -431,7 +439,7 @@ class Scanner(object):
         setpoint = torch.where(move.unsqueeze(-1), q_grid, self.setpoint)
         self.pending = torch.where(on_grid, cell, self.pending)
         self.k = self.k + on_grid.to(self.k.dtype)
-        if bool(round_end.any()):
+        if _any(round_end):
             idx = torch.nonzero(round_end).flatten()
             setpoint[idx] = self._end_round(idx, round_action[idx])
         self.setpoint = setpoint
@@ -463,7 +471,7 @@ class Scanner(object):
             self.last_advance_mm[gi] = torch.where(ok, self.last_advance_mm[gi], torch.zeros_like(self.last_advance_mm[gi]))
         self.last_advance_mm[idx] = torch.where(advance, self.last_advance_mm[idx], torch.zeros_like(self.last_advance_mm[idx]))
         back = action == ACTION_BACKTRACK
-        if bool(back.any()):
+        if _any(back):
             bi = torch.nonzero(back).flatten()
             q[bi] = self._best_q[idx[bi]]
             centre_pose[bi] = self._best_pose[idx[bi]]
