@@ -97,10 +97,21 @@ def test_joint_limit_margin_is_respected():
     assert np.all(q_out >= ENV.lower) and np.all(q_out <= ENV.upper)
 
 
-def test_arm_outside_the_margin_or_box_is_refused():
-    at_limit = START.copy()
-    at_limit[0] = psm_model.JOINT_UPPER[0]
-    assert ENV.filter(at_limit, START)[0] is None
+def test_arm_in_the_margin_band_is_brought_back_inward():
+    in_band = START.copy()
+    in_band[4] = psm_model.JOINT_UPPER[4] - 0.5 * ENV.cfg["joint_margin_rad"]  # wrist pitch
+    command = in_band.copy()
+    command[4] = psm_model.JOINT_UPPER[4] + 1.0  # further out still
+    q_out, verdict = ENV.filter(in_band, command)
+    assert verdict.status == "clipped" and q_out[4] == ENV.upper[4] < in_band[4]
+    assert ENV.acceptable(in_band, q_out)
+
+
+def test_arm_beyond_its_limits_or_outside_the_box_is_refused():
+    beyond = START.copy()
+    beyond[0] = psm_model.JOINT_UPPER[0] + 1e-3
+    q_out, verdict = ENV.filter(beyond, START)
+    assert q_out is None and "beyond its joint limits" in verdict.reason
     env = make_envelope(box_side_m=0.001)
     far = START + [0.2, 0, 0, 0, 0, 0]
     q_out, verdict = env.filter(far, far)

@@ -3,7 +3,8 @@
 Given the arm's current joints and a commanded setpoint, ``SafetyEnvelope.filter`` returns a
 setpoint that is guaranteed to be
 
-- finite, and within the joint limits shrunk by a margin;
+- finite, and within the joint limits shrunk by a margin (an arm inside the margin band is
+  clipped back inward; one beyond the limits themselves is refused);
 - at most ``max_joint_step`` away from the current joints, per joint, per control cycle;
 - such that the probe tip moves at most ``max_tip_speed`` times the cycle time;
 - with the probe tip inside a box around the start pose (once a box is set),
@@ -119,9 +120,12 @@ class SafetyEnvelope(object):
             return None, Verdict("refused", "the arm's joint state is not 6 finite values")
         if q_command.shape != (6,) or not np.all(np.isfinite(q_command)):
             return None, Verdict("refused", "the command is not 6 finite joint values")
-        if np.any(q_current < self.lower - 1e-9) or np.any(q_current > self.upper + 1e-9):
-            return None, Verdict("refused", "the arm is within the joint-limit margin already: move it back "
-                                            "inside (e.g. move_jp to the start pose) before servoing")
+        # Inside the margin band (a clipped setpoint plus tracking error or noise) the command is
+        # clipped back inside the margin, which moves the arm inward; only an arm beyond its
+        # joint limits themselves is refused.
+        if np.any(q_current < psm_model.JOINT_LOWER - 1e-9) or np.any(q_current > psm_model.JOINT_UPPER + 1e-9):
+            return None, Verdict("refused", "the arm is beyond its joint limits: move it back inside (e.g. "
+                                            "move_jp to the start pose) before servoing")
         tip_now = self._tip(q_current)
         if not self.in_box(tip_now):
             return None, Verdict("refused", "the probe tip is outside the safety box around the start pose")
@@ -174,6 +178,8 @@ class SafetyEnvelope(object):
         return None
 
 
+HARD_LOWER, HARD_UPPER = psm_model.JOINT_LOWER.tolist(), psm_model.JOINT_UPPER.tolist()
+
 #: ``BatchedSafetyEnvelope.filter`` statuses, per arm.
 STATUS_OK, STATUS_CLIPPED, STATUS_REFUSED = 0, 1, 2
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_CLIPPED: "clipped", STATUS_REFUSED: "refused"}
@@ -199,6 +205,8 @@ class BatchedSafetyEnvelope(object):
         revolute = np.array([t == psm_model.REVOLUTE for t in psm_model.JOINT_TYPES])
         margin = np.where(revolute, self.cfg["joint_margin_rad"], self.cfg["joint_margin_m"])
         self.lower = torch.as_tensor(psm_model.JOINT_LOWER + margin, dtype=dt, device=dev)
+        self.hard_lower = torch.as_tensor(psm_model.JOINT_LOWER, dtype=dt, device=dev)
+        self.hard_upper = torch.as_tensor(psm_model.JOINT_UPPER, dtype=dt, device=dev)
         self.upper = torch.as_tensor(psm_model.JOINT_UPPER - margin, dtype=dt, device=dev)
         self.max_step = torch.as_tensor(self.cfg["max_joint_step"], dtype=dt, device=dev)
         self.max_tip_step = self.cfg["max_tip_speed_m_s"] * float(control_period_s)
@@ -252,7 +260,7 @@ class BatchedSafetyEnvelope(object):
         finite = torch.isfinite(q_current).all(-1) & torch.isfinite(q_command).all(-1)
         cur = torch.where(finite.unsqueeze(-1), q_current, torch.zeros_like(q_current))
         cmd = torch.where(finite.unsqueeze(-1), q_command, cur)
-        inside = ((cur >= self.lower - 1e-9) & (cur <= self.upper + 1e-9)).all(-1)
+        inside = ((cur >= self.hard_lower - 1e-9) & (cur <= self.hard_upper + 1e-9)).all(-1)  # see SafetyEnvelope
         tip_now = self._tip(cur)
         valid = finite & inside & self.in_box(tip_now)
         q = torch.minimum(torch.maximum(cmd, self.lower), self.upper)
@@ -303,7 +311,7 @@ class BatchedSafetyEnvelope(object):
         cmd = q_command.tolist()[0]
         isfinite = math.isfinite
         if not (all(isfinite(v) for v in cur) and all(isfinite(v) for v in cmd)) or bad_box \
-                or not all(lo - 1e-9 <= c <= hi + 1e-9 for c, lo, hi in zip(cur, low, high)):
+                or not all(lo - 1e-9 <= c <= hi + 1e-9 for c, lo, hi in zip(cur, HARD_LOWER, HARD_UPPER)):
             return self._refused_one(q_hold)
         # q = clamp(cmd, limits); step = clamp(q - cur, +-max_step) (finite values: min/max agree
         # with torch.minimum/maximum)
