@@ -209,3 +209,21 @@ def test_every_controller_is_behind_the_envelope_and_a_refused_arm_stops():
     assert second.done.tolist() == [False, True] and not bool(second.localized[1])
     assert torch.equal(second.q_setpoint[1], first.q_setpoint[1])
     assert ctrl.refused.tolist() == [False, True]
+
+
+def test_a_command_through_the_box_wall_holds_the_arm_where_it_is():
+    env = make_envelope(box_below_m=0.01, max_joint_step=[0.2, 0.2, 0.05, 1.6, 1.6, 1.6], max_tip_speed_m_s=1.0)
+    q = START.copy()
+    for _ in range(200):  # push down the shaft: the steps shrink at the wall, then the arm holds
+        q_out, verdict = env.filter(q, q + [0, 0, 0.01, 0, 0, 0])
+        if "held" in verdict.reason:
+            break
+        q = q_out
+    assert verdict.status == "clipped" and "held" in verdict.reason
+    assert np.allclose(q_out, q, atol=1e-9) and env.acceptable(q, q_out)
+    batched = BatchedSafetyEnvelope(BKIN, 1, dict(box_below_m=0.01, max_joint_step=[0.2, 0.2, 0.05, 1.6, 1.6, 1.6],
+                                                 max_tip_speed_m_s=1.0), control_period_s=0.1)
+    batched.set_box(*[v[None] for v in KIN.probe_tip_axis(START)])
+    qb, status = batched.filter(torch.as_tensor(q[None]), torch.as_tensor((q + [0, 0, 0.01, 0, 0, 0])[None]),
+                                torch.as_tensor(START[None]))
+    assert status.tolist() == [STATUS_CLIPPED] and np.allclose(qb.numpy()[0], q_out, atol=1e-9)

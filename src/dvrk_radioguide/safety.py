@@ -143,12 +143,18 @@ class SafetyEnvelope(object):
                 break
             scale *= 0.5
         else:
-            return None, Verdict("refused", "no step toward the command keeps the tip in the envelope")
+            # No step toward the command keeps the tip inside (at the box wall, pushing out): hold
+            # where the arm is, which breaks no rule, unless it sits in the limit-margin band.
+            if np.any(np.clip(q_current, self.lower, self.upper) != q_current):
+                return None, Verdict("refused", "no step toward the command keeps the tip in the envelope")
+            scale = 0.0
         clipped |= scale < 1.0
         q = np.clip(q, self.lower, self.upper)
         if not self.acceptable(q_current, q):
             return None, Verdict("refused", "the filtered command still breaks the envelope")
-        if scale < 1.0:
+        if scale == 0.0:
+            reason = "held: every step toward the command breaks the tip speed or the box"
+        elif scale < 1.0:
             reason = "shortened to %.0f%% (tip speed or box)" % (100 * scale)
         elif clipped:
             reason = "clipped to the joint limits or the per-cycle step"
@@ -276,8 +282,10 @@ class BatchedSafetyEnvelope(object):
             if not bool(bad.any()):
                 break
             scale = torch.where(bad, 0.5 * scale, scale)
-        else:
-            valid = valid & ~bad
+        else:  # hold where the arm is (see SafetyEnvelope.filter), unless it is in the margin band
+            band = (torch.minimum(torch.maximum(cur, self.lower), self.upper) != cur).any(-1)
+            valid = valid & ~(bad & band)
+            scale = torch.where(bad, torch.zeros_like(scale), scale)
         clipped = clipped | (scale < 1.0)
         q = torch.minimum(torch.maximum(cur + scale.unsqueeze(-1) * step, self.lower), self.upper)
         status = torch.where(clipped, torch.full_like(scale, STATUS_CLIPPED, dtype=torch.long),
@@ -345,8 +353,10 @@ class BatchedSafetyEnvelope(object):
             if not (math.sqrt(dx * dx + dy * dy + dz * dz) > self.max_tip_step or not in_box(tip)):
                 break
             scale = 0.5 * scale
-        else:
-            return self._refused_one(q_hold)
+        else:  # hold where the arm is, unless it is in the margin band (as the batched path)
+            if any(min(max(u, lo), hi) != u for u, lo, hi in zip(cur, low, high)):
+                return self._refused_one(q_hold)
+            scale = 0.0
         clipped = clipped or scale < 1.0
         q = [min(max(u + scale * d, lo), hi) for u, d, lo, hi in zip(cur, step, low, high)]
         code = STATUS_CLIPPED if clipped else STATUS_OK
