@@ -97,8 +97,11 @@ class ArmClient(object):
     """One arm (``PSM1``...) of a dVRK 2.2 console, or of the mock PSM."""
 
     def __init__(self, arm="PSM1", expected_interval=0.01, on_command=None, cartesian=True, commands=True,
-                 guard=None, measured_cp=None):
+                 guard=None, measured_cp=None, on_measured_js=None):
         self.arm = check_arm_name(arm)
+        #: Called as ``on_measured_js(msg)`` with every measured_js message, good or rejected (e.g.
+        #: to record it), so a client needs no second subscription to a 1 kHz topic.
+        self.on_measured_js = on_measured_js
         self.expected_interval = expected_interval
         #: Called as ``on_command(topic, msg)`` after each command is published (e.g. to record it).
         self.on_command = on_command
@@ -176,6 +179,8 @@ class ArmClient(object):
                 latest.msg, latest.received, latest.q = msg, rospy.get_rostime(), q
                 latest.count += 1
             self._lock.notify_all()
+        if self.on_measured_js is not None:
+            self.on_measured_js(msg)
 
     def _on_measured_cp(self, msg):
         p, o = msg.pose.position, msg.pose.orientation

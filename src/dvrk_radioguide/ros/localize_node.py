@@ -289,8 +289,10 @@ class LocalizeNode(object):
         self._readings_rejected = 0
         self._reading_stamps = []
         self._remote_answer = None
+        ns = "/%s/" % self.arm_name
+        record_js = None if self.bag is None else self._bag_callback(ns + "measured_js", 0.95 / p["bag_joint_rate"])
         self.arm = ArmClient(self.arm_name, on_command=self._record_command, cartesian=False, measured_cp=True,
-                             commands=not self.dry_run,
+                             commands=not self.dry_run, on_measured_js=record_js,
                              guard=lambda prev, q: self.envelope.check_setpoint(prev, q))
         # Ctrl+C or a shutdown while a move_jp runs: hold, while the connections are still up
         # (rospy runs on_shutdown hooks before it closes the topics).
@@ -298,12 +300,10 @@ class LocalizeNode(object):
         ns = "/%s/" % self.arm_name
         self._subs = [rospy.Subscriber(self.reading_topic, ProbeReading, self._on_reading, queue_size=20),
                       rospy.Subscriber("~confirm", String, self._on_confirm, queue_size=5)]
-        if self.bag is not None:
-            for topic, kind in ((ns + "measured_js", JointState),
-                                (ns + "operating_state", OperatingState), (ns + "error", String),
+        if self.bag is not None:  # measured_js is recorded through the arm client's own subscription
+            for topic, kind in ((ns + "operating_state", OperatingState), (ns + "error", String),
                                 (ns + "warning", String)):
-                interval = 0.95 / p["bag_joint_rate"] if topic.endswith("measured_js") else 0.0
-                self._subs.append(rospy.Subscriber(topic, kind, self._bag_callback(topic, interval), queue_size=50))
+                self._subs.append(rospy.Subscriber(topic, kind, self._bag_callback(topic), queue_size=50))
         self.pub_status = rospy.Publisher("~status", String, queue_size=10, latch=True)
         self.pub_raw = rospy.Publisher("~cps_raw", Float64, queue_size=10)
         self.pub_filtered = rospy.Publisher("~cps_filtered", Float64, queue_size=10)
