@@ -238,8 +238,8 @@ class EnvelopedController(Controller):
 
     Every setpoint the mode returns is filtered against the arm's measured joints; an arm whose
     command is refused holds its last setpoint and is done from then on, never localised (the
-    robot node aborts there). ``last_status`` (N,) holds each arm's last ``safety.STATUS_*``;
-    ``refused`` (N,) which arms were stopped. Other attributes are the mode's own.
+    robot node aborts there). ``refused`` (N,) says which arms were stopped. Other attributes
+    are the mode's own.
     """
 
     def __init__(self, inner, envelope):
@@ -248,7 +248,6 @@ class EnvelopedController(Controller):
         self.mode = inner.mode
         n, dev = envelope.n, envelope.lower.device
         self.last_setpoint = torch.zeros(n, 6, dtype=envelope.lower.dtype, device=dev)
-        self.last_status = torch.zeros(n, dtype=torch.long, device=dev)
         self.refused = torch.zeros(n, dtype=torch.bool, device=dev)
         self.was_done = torch.zeros(n, dtype=torch.bool, device=dev)
 
@@ -266,7 +265,6 @@ class EnvelopedController(Controller):
         self.last_setpoint = torch.where(m.unsqueeze(-1), obs.q.to(self.last_setpoint.dtype), self.last_setpoint)
         self.refused &= ~m
         self.was_done &= ~m
-        self.last_status = torch.where(m, torch.zeros_like(self.last_status), self.last_status)
 
     def act(self, obs):
         from .safety import STATUS_REFUSED
@@ -278,7 +276,6 @@ class EnvelopedController(Controller):
         # a clipped final move).
         q = torch.where((self.refused | self.was_done).unsqueeze(-1), self.last_setpoint, q)
         self.last_setpoint = q
-        self.last_status = status
         done = torch.as_tensor(decision.done, device=q.device) | self.refused
         self.was_done = self.was_done | done
         localized = torch.as_tensor(decision.localized, device=q.device) & ~self.refused
