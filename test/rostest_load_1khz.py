@@ -1,15 +1,17 @@
 #!/usr/bin/env python3
 """rostest node (load_1khz.test): the node keeps its rate while the mock publishes at 1 kHz.
 
-The test measures the rate the mock actually reaches (measured_js and measured_cp, printed: on
-this 2-core machine the Python mock tops out at 450-750 Hz, so the floor checked is 400 Hz), runs
-``hybrid_localize.py`` in scan mode for ``STEPS`` decisions (exit 1: step limit, or 0 if it
-localises first) and checks from its summary.json that nothing aborted the run (no watchdog
-fired, no joint sample was rejected) and that the decisions went on at the probe's pace: at
-least every second reading used on average (mean period under 200 ms) and never a gap of five.
-The measured period is printed and written to load_figures.json: it is NOT held to 100 ms here,
-because on this machine it is not (about 150 ms at 1 kHz: a decision that starts late skips a
-reading rather than compress its setpoint ramp; docs/safety.md).
+The test measures the rate the mock actually reaches (measured_js and measured_cp, counted as
+raw messages so that the measurement adds little load; printed: on this 2-core machine the
+Python mock tops out at 450-750 Hz, so the floor checked is 400 Hz), runs ``hybrid_localize.py``
+in scan mode for ``STEPS`` decisions (exit 1: step limit, or 0 if it localises first) and checks
+from its record that nothing aborted the run (no watchdog fired, no joint sample was rejected)
+and that the decisions kept to the probe's 10 Hz pace: at least 65 % of the cycles took the very
+next reading (a cycle under 150 ms), the mean period is under 140 ms and no cycle missed more
+than three readings (under 450 ms). On this 2-core machine the mock alone takes one core, so the
+node shares the other with the probe simulator and this test: seven runs took the next reading
+in 76-92 % of the cycles (mean period 108-125 ms, max 200-308 ms). The figures are printed and
+written to load_figures.json; docs/safety.md has them.
 """
 import json
 import os
@@ -21,12 +23,10 @@ import unittest
 import numpy as np
 import rospy
 import rostest
-from geometry_msgs.msg import PoseStamped
-from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
 from dvrk_radioguide.ros.arm_client import ArmClient
-from dvrk_radioguide.run_record import read_summary
+from dvrk_radioguide.run_record import read_steps, read_summary
 
 from rostest_helpers import Recorder, wait_until
 
@@ -49,7 +49,7 @@ class TestLoad1kHz(unittest.TestCase):
             os.makedirs(record_base)
         arm = ArmClient("PSM1")
         self.assertEqual(arm.wait_for_connections(timeout=30.0), [])
-        js, cp = Recorder("/PSM1/measured_js", JointState), Recorder("/PSM1/measured_cp", PoseStamped)
+        js, cp = Recorder("/PSM1/measured_js", rospy.AnyMsg), Recorder("/PSM1/measured_cp", rospy.AnyMsg)
         log = open(os.path.join(record_base, "node.log"), "w")
         proc = subprocess.Popen(["rosrun", PKG, "hybrid_localize.py", "_mode:=scan", "_auto_confirm:=true",
                                  "_record_dir:=%s" % record_base, "_retract_mm:=0", "_max_steps:=%d" % STEPS],
@@ -73,23 +73,28 @@ class TestLoad1kHz(unittest.TestCase):
         self.assertTrue(wait_until(lambda: os.path.isfile(os.path.join(folder, "summary.json")), 10.0))
         summary = read_summary(folder)
         period = summary["cycle_period"]
+        steps = read_steps(os.path.join(folder, "steps.csv"))
+        cycles = np.diff(steps["t_decision"]) * 1e3
+        on_pace = float(np.mean(cycles < 150.0)) if cycles.size else 0.0
         print("\nmock measured_js %.0f Hz, measured_cp %.0f Hz during the run; node decisions: period mean %.1f ms, "
-              "std %.1f, p99 %.1f, max %.1f ms over %d cycles; decision time p99 %.2f ms; exit %d, outcome %s"
+              "std %.1f, p99 %.1f, max %.1f ms over %d cycles, %.0f %% of them on the next reading; decision time "
+              "p99 %.2f ms; %s setpoint streams re-timed; exit %d, outcome %s"
               % (js_rate, cp_rate, period["mean"], period["std"], period["p99"], period["max"], period["n"],
-                 summary["decision_time"]["p99"], proc.returncode, summary["outcome"]))
+                 100 * on_pace, summary["decision_time"]["p99"], (summary.get("safety") or {}).get("stream_retimed"),
+                 proc.returncode, summary["outcome"]))
         with open(os.path.join(record_base, "load_figures.json"), "w") as stream:
             json.dump({"measured_js_hz": js_rate, "measured_cp_hz": cp_rate, "cycle_period_ms": period,
-                       "decision_time_ms": summary["decision_time"], "exit": proc.returncode}, stream, indent=1)
+                       "on_next_reading": on_pace, "decision_time_ms": summary["decision_time"],
+                       "exit": proc.returncode}, stream, indent=1)
         self.assertIn(proc.returncode, (0, 1), "the run ended with %s: %s" % (proc.returncode, summary["abort_reason"]))
         self.assertNotEqual(summary["outcome"], "aborted")
         self.assertGreaterEqual(js_rate, 400.0, "the mock published measured_js at %.0f Hz only" % js_rate)
         rejected = {k: v for k, v in (summary.get("rejected_js") or {}).items() if k != "accepted_js"}
         self.assertEqual(sum(rejected.values()), 0, "samples were rejected: %s" % rejected)
         self.assertGreaterEqual(period["n"], 20)
-        self.assertLess(period["mean"], 200.0, "decision period %.1f ms: fewer than every second reading used"
-                        % period["mean"])
-        self.assertLess(period["max"], 500.0)
-        self.assertTrue(np.isfinite(period["max"]))
+        self.assertGreaterEqual(on_pace, 0.65, "only %.0f %% of the cycles took the next reading" % (100 * on_pace))
+        self.assertLess(period["mean"], 140.0, "decision period %.1f ms at a 10 Hz probe" % period["mean"])
+        self.assertLess(period["max"], 450.0, "a cycle of %.1f ms missed more than three readings" % period["max"])
 
 
 if __name__ == "__main__":

@@ -5,8 +5,10 @@ Targets: EpisodeSetup.draw_targets(50 mm, seed 0), episodes 0, 2, 3, 4 and 5 - t
 of the evaluation's 50 mm case that the batched scan evaluation localises (episode 1 is a
 source 180 mm away that no mode reaches). For each mode (hybrid and drl only once their policy
 file is shipped; skipped with the reason otherwise) the node runs once per target on simulated
-time (/clock at 1x); scored from the ground-truth topic: the final probe tip within 5 mm and
-the outcome 'localized'. The first record of each mode is checked for completeness: summary.json
+time (/clock at 1x); scored as the batched evaluation scores (``run_record.score_record``
+against the ground-truth topic): scan and hybrid reach every source (the tip within 5 mm at
+some step) and declare at least three of five, drl declares at least one, and no declaration
+is false. The first record of each mode is checked for completeness: summary.json
 keys, the rosbag read back with the rosbag API (the topics the run used), steps.csv, report.png.
 """
 import os
@@ -90,30 +92,39 @@ class TestLocalizeModes(unittest.TestCase):
             self.skipTest(why)
         runner = StackEpisodes(mode, os.path.join(self.base, mode), start_tip=self.setup.start_pose()[:3, 3],
                                node_params={"noise": "paper"}, timeout_s=600)
-        finals, outcomes = [], []
+        scores = []
         for i, target in zip(EPISODES, self.targets):
             s = runner.run(target, index=i)
-            rospy.loginfo("%s episode %d: %s, %d steps, final tip %.2f mm from the source, %.0f s wall",
-                          mode, i, s["outcome"], s["steps"], s["final_distance_mm"], s["wall_s"])
-            finals.append(s["final_distance_mm"])
-            outcomes.append(s["outcome"])
+            rospy.loginfo("%s episode %d: %s, %d steps, closest %.2f mm, final tip %.2f mm from the source, %.0f s wall",
+                          mode, i, s["outcome"], s["steps"], s["min_distance_mm"], s["final_distance_mm"], s["wall_s"])
+            scores.append(s)
             if i == EPISODES[0]:
                 self.check_record(s["record"])
+        outcomes = [s["outcome"] for s in scores]
         self.assertNotIn("aborted", outcomes, "%s outcomes %s" % (mode, outcomes))
+        # The batched evaluation's two scores, from the records and the ground truth:
+        # a declaration ("localized") is never false - the tip is within 5 mm of the source.
+        finals = [s["final_distance_mm"] for s in scores if s["declared"]]
+        self.assertTrue(np.all(np.asarray(finals) <= 5.0), "%s declared at %s mm" % (mode, finals))
+        declared = sum(s["declared"] for s in scores)
         if mode == "drl":
-            # drl is the paper's weak baseline (about 0.66 success at 50 mm in the batched
+            # drl is the paper's weak baseline (about 0.64 success at 50 mm in the batched
             # evaluation) and the ROS stack draws other noise than the batched run: it must
             # finish every run cleanly and localise at least one of the five.
-            self.assertGreaterEqual(outcomes.count("localized"), 1, "drl outcomes %s" % outcomes)
-            finals = [f for f, o in zip(finals, outcomes) if o == "localized"]
+            self.assertGreaterEqual(declared, 1, "drl outcomes %s" % outcomes)
         else:
-            self.assertTrue(all(o == "localized" for o in outcomes), "%s outcomes %s" % (mode, outcomes))
+            # The paper's success (the tip within 5 mm of the source at some step) on every
+            # target; the self-stop is rarer (0.86-0.88 of runs at 50 mm in the batched
+            # evaluation: a run may end at the step limit next to the source without the
+            # estimate being sure enough), so three of five must be declared.
+            closest = [round(s["min_distance_mm"], 1) for s in scores]
+            self.assertTrue(all(s["success"] for s in scores), "%s closest approach %s mm" % (mode, closest))
+            self.assertGreaterEqual(declared, 3, "%s outcomes %s" % (mode, outcomes))
         namespaces = set(self.namespaces)
         wanted = {"probe_axis", "detection_cone", "tip_path", "estimated_source"}
         if mode != "drl":
             wanted.add("phase1_heat_map")
         self.assertTrue(wanted <= namespaces, "markers seen: %s" % sorted(namespaces))
-        self.assertTrue(np.all(np.asarray(finals) <= 5.0), "%s final distances %s mm" % (mode, finals))
 
     def test_scan(self):
         self.run_mode("scan")

@@ -11,7 +11,7 @@ import pytest
 
 from dvrk_radioguide import psm_model
 from dvrk_radioguide.localize_tools import (LocalizeError, check_servo_jump, cone_segments, estimate_geometry,
-                                            heat_colour, retract_pose, servo_schedule, servo_setpoints,
+                                            heat_colour, next_reading_time, retract_pose, servo_schedule, servo_setpoints,
                                             ticks_per_decision)
 from dvrk_radioguide.operator_console import (OperatorAbort, Prompter, format_step_line, format_summary,
                                               parse_answer, stdin_is_console)
@@ -41,15 +41,50 @@ def test_schedule_ends_before_the_next_reading_at_the_nominal_spacing():
 
 
 def test_schedule_of_a_late_decision_is_compressed_then_given_up():
-    # 20 ms late: spacing shrinks to fit (>= 0.85 of nominal).
+    # 11 ms late: spacing shrinks to fit.
     t = servo_schedule(now=10.012, next_reading=10.1, ticks=10, servo_period=0.01, margin=0.002)
     assert t[0] == pytest.approx(10.012) and t[-1] == pytest.approx(10.098)
-    assert np.all(np.diff(t) >= 0.85 * 0.01 - 1e-12)
-    # Much later: nominal spacing from now (the reading after the next one is used).
+    assert np.all(np.diff(t) < 0.01)
+    # 48 ms late: still fits at half the nominal spacing (the default floor).
     t = servo_schedule(now=10.05, next_reading=10.1, ticks=10, servo_period=0.01, margin=0.002)
-    assert t[0] == pytest.approx(10.05)
+    assert t[0] == pytest.approx(10.05) and t[-1] == pytest.approx(10.098)
+    assert np.all(np.diff(t) >= 0.5 * 0.01 - 1e-12)
+    # Later: nominal spacing from now (the reading after the next one is used).
+    t = servo_schedule(now=10.06, next_reading=10.1, ticks=10, servo_period=0.01, margin=0.002)
+    assert t[0] == pytest.approx(10.06)
     np.testing.assert_allclose(np.diff(t), 0.01)
     assert servo_schedule(5.0, None, 3, 0.01).tolist() == pytest.approx([5.0, 5.01, 5.02])
+
+
+def test_schedule_never_compresses_a_step_faster_than_the_envelope_allows():
+    # A step using 90 % of a cycle's allowance may be squeezed to 90 % of the nominal spacing,
+    # no further: 24 ms late it would need 8.4 ms, so it goes at the nominal spacing.
+    t = servo_schedule(now=10.022, next_reading=10.1, ticks=10, servo_period=0.01, margin=0.002,
+                       rate_fraction=0.9)
+    np.testing.assert_allclose(np.diff(t), 0.01)
+    t = servo_schedule(now=10.012, next_reading=10.1, ticks=10, servo_period=0.01, margin=0.002,
+                       rate_fraction=0.9)
+    assert t[-1] == pytest.approx(10.098) and np.all(np.diff(t) >= 0.9 * 0.01 - 1e-12)
+    # A step over the allowance (the arm lagged its setpoint) is never compressed.
+    t = servo_schedule(now=10.012, next_reading=10.1, ticks=10, servo_period=0.01, margin=0.002,
+                       rate_fraction=1.2)
+    assert t[0] == pytest.approx(10.012)
+    np.testing.assert_allclose(np.diff(t), 0.01)
+
+
+def test_next_reading_is_predicted_from_the_least_delayed_stamp():
+    # 10 Hz readings, each stamped late by its wake-up jitter (0-6 ms).
+    jitter = [0.001, 0.006, 0.0, 0.003, 0.005]
+    stamps = [10.0 + 0.1 * k + j for k, j in enumerate(jitter)]
+    # The last reading came 5 ms late: the next is due at 10.5 (the on-time phase), not 10.505.
+    assert next_reading_time(stamps, stamps[-1] + 0.075, 0.1) == pytest.approx(10.5)
+    # Several readings ahead, and a stamp exactly at ``after`` counts.
+    assert next_reading_time(stamps, 10.75, 0.1) == pytest.approx(10.8)
+    assert next_reading_time([10.2], 10.2, 0.1) == pytest.approx(10.2)
+    with pytest.raises(LocalizeError):
+        next_reading_time([], 1.0, 0.1)
+    with pytest.raises(LocalizeError):
+        next_reading_time([1.0], 1.0, 0.0)
 
 
 def test_setpoints_interpolate_linearly_to_the_goal():
@@ -255,6 +290,14 @@ def test_step_log_csv_round_trip(tmp_path):
     data = read_steps(path)
     np.testing.assert_allclose(data["tip_z"], [-0.1, -0.11, -0.12])
     assert np.isnan(data["est_x"]).all()
+    # Wall-clock stamps (a robot run without simulated time) keep their milliseconds.
+    log = StepLog()
+    for k in range(2):
+        log.append(**dict(_row(k + 1, 0, [0.0, 0.0, -0.1]), t_decision=1797200990.1234 + 0.1 * k,
+                          t_obs=1797200990.2345 + 0.1 * k))
+    data = read_steps(log.write_csv(str(tmp_path / "wall.csv")))
+    np.testing.assert_allclose(np.diff(data["t_decision"]), [0.1], atol=1e-6)
+    assert data["t_obs"][0] == pytest.approx(1797200990.2345, abs=1e-6)
     with pytest.raises(RunRecordError):
         log.append(step=1)
 

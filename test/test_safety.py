@@ -35,6 +35,32 @@ def test_nothing_emitted_breaks_the_envelope(offset, command):
     assert ENV.acceptable(q_current, q_out)
 
 
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(offset=joint_offsets, command=st.lists(st.floats(-3, 3), min_size=6, max_size=6),
+       late=st.floats(0.0, 0.1))
+def test_a_compressed_stream_is_never_faster_than_the_envelope_allows(offset, command, late):
+    """What the node streams: the filtered step, scheduled for a decision ``late`` s after the
+    reading. Every tick's joint and tip speed stays within the per-cycle limits over a cycle."""
+    from dvrk_radioguide.localize_tools import servo_schedule, servo_setpoints
+
+    q_current = np.clip(START + np.asarray(offset) * [1, 1, 0.1, 1, 1, 1], ENV.lower, ENV.upper)
+    q_out, _ = ENV.filter(q_current, command)
+    if q_out is None:
+        return
+    fraction = ENV.step_fraction(q_current, q_out, 10)
+    times = servo_schedule(10.0 + late, 10.1, 10, 0.01, margin=0.002, rate_fraction=fraction)
+    setpoints = np.vstack([q_current, servo_setpoints(q_current, q_out, 10)])
+    # The previous stream's last setpoint left a cycle before this one's is due (10.098 - 0.1).
+    dt = np.diff(np.concatenate([[9.998], times]))
+    assert np.all(dt >= 0.005 - 1e-12)
+    joint_speed = np.abs(np.diff(setpoints, axis=0)) / dt[:, None]
+    assert np.all(joint_speed <= ENV.max_step / ENV.period + 1e-6)
+    if np.any(dt < 0.01 - 1e-12):  # compressed: no tick's tip chord faster than the speed limit
+        tips = np.array([KIN.probe_tip_axis(q)[0] for q in setpoints])
+        tip_speed = np.linalg.norm(np.diff(tips, axis=0), axis=1) / dt
+        assert np.all(tip_speed <= ENV.max_tip_step / ENV.period + 1e-6)
+
+
 @settings(max_examples=200, deadline=None)
 @given(state=st.lists(any_float, min_size=6, max_size=6), command=st.lists(any_float, min_size=6, max_size=6))
 def test_arbitrary_states_are_refused_or_safe(state, command):

@@ -43,14 +43,36 @@ def ticks_per_decision(rate_hz, servo_rate_hz):
     return max(int(round(servo_rate_hz / rate_hz)), 1)
 
 
-def servo_schedule(now, next_reading, ticks, servo_period, margin=0.002, min_spacing=0.85):
+def next_reading_time(stamps, after, period):
+    """When the first probe reading at or after ``after`` is due, from recent reading stamps.
+
+    A probe driver publishes on a fixed period, each reading a little late by its own wake-up
+    jitter: every recent stamp is projected forward by whole ``period`` s to its first slot at
+    or after ``after``, and the earliest projection is the answer (the least-delayed phase, so a
+    reading that comes on time is not missed after a late one). ``stamps`` in s, any order.
+    """
+    s = np.asarray(stamps, dtype=float).reshape(-1)
+    s = s[np.isfinite(s)]
+    if s.size == 0 or not period > 0:
+        raise LocalizeError("next_reading_time needs reading stamps and a period > 0")
+    k = np.maximum(np.ceil((after - s) / period - 1e-9), 0.0)
+    return float(np.min(s + k * period))
+
+
+def servo_schedule(now, next_reading, ticks, servo_period, margin=0.002, min_spacing=0.5, rate_fraction=0.0):
     """Send times (ticks,) of one decision's setpoints.
 
     Nominally ``servo_period`` apart, starting as late as lets the last one go out ``margin`` s
     before ``next_reading`` (when the next probe reading is due). A decision that came late is
     streamed from ``now`` with the spacing shrunk to fit before the reading, down to
-    ``min_spacing`` times ``servo_period``; later still, it is streamed at the nominal spacing
-    from ``now`` and the reading after the next one is used. Never before ``now``.
+    ``max(min_spacing, rate_fraction)`` times ``servo_period``; later still, it is streamed at
+    the nominal spacing from ``now`` and the reading after the next one is used. Never before
+    ``now``.
+
+    ``rate_fraction`` is the step's share of what the safety envelope allows per control cycle
+    (``SafetyEnvelope.step_fraction``): a stream at that spacing moves every joint and the tip at
+    most as fast as the envelope's per-cycle limits spread over a whole cycle, so shrinking the
+    spacing never makes the arm faster than the envelope allows.
     """
     if ticks < 1 or not servo_period > 0:
         raise LocalizeError("ticks must be >= 1 and servo_period > 0")
@@ -64,7 +86,8 @@ def servo_schedule(now, next_reading, ticks, servo_period, margin=0.002, min_spa
     if ticks == 1:
         return np.array([now])
     spacing = (end - now) / (ticks - 1)
-    if spacing >= min_spacing * servo_period:
+    floor = max(float(min_spacing), float(rate_fraction)) * servo_period
+    if spacing >= floor:
         return now + spacing * np.arange(ticks)
     return now + nominal
 

@@ -229,6 +229,9 @@ STEP_COLUMNS = (
     + ["cps_raw", "cps_filtered", "est_x", "est_y", "est_z", "est_angle_deg", "est_distance_mm", "localized"]
 )
 
+#: Columns that are times in seconds (ROS time, wall clock).
+TIME_COLUMNS = ("t_decision", "t_obs", "wall_decision")
+
 
 class StepLog(object):
     """Rows of ``STEP_COLUMNS`` kept in memory (a run is at most a few thousand steps)."""
@@ -255,12 +258,14 @@ class StepLog(object):
         return {c: self.column(c) for c in STEP_COLUMNS}
 
     def write_csv(self, path):
+        # Times to the microsecond (wall-clock epoch seconds need 16 digits), the rest to 9.
+        formats = ["%.6f" if c in TIME_COLUMNS else "%.9g" for c in STEP_COLUMNS]
         with open(path, "w", newline="") as stream:
             writer = csv.writer(stream)
             writer.writerow(STEP_COLUMNS)
             for row in self.rows:
                 writer.writerow(["" if (isinstance(v, float) and not math.isfinite(v)) else
-                                 ("%.9g" % v if isinstance(v, float) else v) for v in row])
+                                 (f % v if isinstance(v, float) else v) for f, v in zip(formats, row)])
         return path
 
 

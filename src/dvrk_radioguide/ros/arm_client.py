@@ -97,7 +97,7 @@ class ArmClient(object):
     """One arm (``PSM1``...) of a dVRK 2.2 console, or of the mock PSM."""
 
     def __init__(self, arm="PSM1", expected_interval=0.01, on_command=None, cartesian=True, commands=True,
-                 guard=None, measured_cp=None, on_measured_js=None):
+                 guard=None, measured_cp=None, on_measured_js=None, setpoint_js=True):
         self.arm = check_arm_name(arm)
         #: Called as ``on_measured_js(msg)`` with every measured_js message, good or rejected (e.g.
         #: to record it), so a client needs no second subscription to a 1 kHz topic.
@@ -142,10 +142,11 @@ class ArmClient(object):
         self._subs = [
             rospy.Subscriber(ns + "operating_state", OperatingState, self._on_state, queue_size=50),
             rospy.Subscriber(ns + "measured_js", JointState, self._on_measured_js, queue_size=5),
-            rospy.Subscriber(ns + "setpoint_js", JointState, self._keep("setpoint_js"), queue_size=5),
             rospy.Subscriber(ns + "warning", String, self._on_text(self.warnings, "warning"), queue_size=50),
             rospy.Subscriber(ns + "error", String, self._on_text(self.errors, "error"), queue_size=50),
         ]
+        if setpoint_js:  # ``setpoint_js=False`` saves a 1 kHz subscription for a client that never reads it
+            self._subs.append(rospy.Subscriber(ns + "setpoint_js", JointState, self._keep("setpoint_js"), queue_size=5))
         if cartesian or measured_cp:  # measured_cp only: ``cartesian=False, measured_cp=True``
             self._subs.append(rospy.Subscriber(ns + "measured_cp", PoseStamped, self._on_measured_cp, queue_size=5))
         if cartesian:  # ``cartesian=False`` saves the 100 Hz local/measured_cp for a joint-space client

@@ -50,8 +50,8 @@ from ..cps_filter import BatchedCpsKalman
 from ..kinematics import IKError, PsmKinematics
 from ..localize_params import ParamError, read_params
 from ..localize_tools import (LocalizeError, check_servo_jump, cone_half_angle, cone_segments, estimate_geometry,
-                              heat_colour, retract_pose, servo_schedule, servo_setpoints, ticks_per_decision,
-                              watchdog)
+                              heat_colour, next_reading_time, retract_pose, servo_schedule, servo_setpoints,
+                              ticks_per_decision, watchdog)
 from ..observation import ObservationBuilder
 from ..operator_console import OperatorAbort, Prompter, format_arm_state, format_step_line, format_summary
 from ..probe_model import ProbeParams
@@ -276,7 +276,8 @@ class LocalizeNode(object):
         self.final_tip = None
         self.decision_ms = []
         self.decision_times = []
-        self.node_counts = {"node_checked": 0, "node_clipped": 0, "node_refused": 0, "setpoints_checked": 0}
+        self.node_counts = {"node_checked": 0, "node_clipped": 0, "node_refused": 0, "setpoints_checked": 0,
+                            "stream_retimed": 0}
         self.dry_setpoints = 0
         self._dry_prev = None
         self._moving = False       # a move_jp (or homing) may be running on the arm
@@ -293,7 +294,7 @@ class LocalizeNode(object):
         record_js = None if self.bag is None else self._bag_callback(ns + "measured_js", 0.95 / p["bag_joint_rate"])
         self.arm = ArmClient(self.arm_name, on_command=self._record_command, cartesian=False, measured_cp=True,
                              commands=not self.dry_run, on_measured_js=record_js,
-                             guard=lambda prev, q: self.envelope.check_setpoint(prev, q))
+                             guard=lambda prev, q: self.envelope.check_setpoint(prev, q), setpoint_js=False)
         # Ctrl+C or a shutdown while a move_jp runs: hold, while the connections are still up
         # (rospy runs on_shutdown hooks before it closes the topics).
         rospy.on_shutdown(self._on_shutdown_hold)
@@ -692,28 +693,30 @@ class LocalizeNode(object):
             # Stream this decision's setpoints, timed to end just before the reading that follows.
             probe_t = self.probe_period()
             wanted = last_stamp + period - 0.25 * min(period, probe_t)
-            next_reading = last_stamp + probe_t * max(math.ceil((wanted - last_stamp) / probe_t - 1e-9), 1)
+            with self._lock:
+                recent = self._reading_stamps[-10:] or [last_stamp]
+            next_reading = next_reading_time(recent, max(wanted, last_stamp + 1e-6), probe_t)
             try:
                 setpoints = servo_setpoints(last_cmd, q_next, self.ticks)
                 # A dry run's arm stands still: its stream is checked against the pose it would have.
                 check_servo_jump(last_cmd if self.dry_run else q_now, setpoints[0], last_cmd)
             except LocalizeError as exc:
                 raise RunAborted(str(exc), EXIT_ROBOT, "servo_jump")
+            fraction = self.envelope.step_fraction(last_cmd, q_next, self.ticks)
             times = servo_schedule(rospy.get_rostime().to_sec(), next_reading, self.ticks, servo_period,
-                                   margin=self.stream_margin)
-            shift = 0.0
-            for i, (t, sp) in enumerate(zip(times, setpoints)):
-                t = t + shift
-                late = rospy.get_rostime().to_sec() - t
-                if late > 0.5 * servo_period:
-                    # This process stalled: delay the rest of the ramp rather than send it in a
-                    # burst (the arm would see a jump).
-                    shift += late
-                    t += late
-                self._sleep_until(t)
+                                   margin=self.stream_margin, rate_fraction=fraction)
+            for i, sp in enumerate(setpoints):
+                now = rospy.get_rostime().to_sec()
+                if now - times[i] > 0.5 * servo_period:
+                    # This process stalled: the rest of the ramp is re-timed from now as a late
+                    # decision's would be (squeezed to end before the reading if the envelope's
+                    # speeds allow, else at the nominal spacing), never sent in a burst.
+                    times[i:] = servo_schedule(now, next_reading, self.ticks - i, servo_period,
+                                               margin=self.stream_margin, rate_fraction=fraction)
+                    self.node_counts["stream_retimed"] += 1
+                self._sleep_until(times[i])
                 self._watchdog("the localisation (servo stream)")
                 self._send_setpoint(sp)
-                times[i] = t
                 if i == 0 and pending is not None:
                     self._log_step(*pending)
                     pending = None
