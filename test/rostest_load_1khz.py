@@ -9,8 +9,8 @@ from its record that nothing aborted the run (no watchdog fired, no joint sample
 and that the decisions kept to the probe's 10 Hz pace: at least 65 % of the cycles took the very
 next reading (a cycle under 150 ms), the mean period is under 140 ms and no cycle missed more
 than three readings (under 450 ms). On this 2-core machine the mock alone takes one core, so the
-node shares the other with the probe simulator and this test: thirteen runs took the next reading
-in 76-92 % of the cycles (mean period 107-125 ms, max 200-308 ms). The figures are printed and
+node shares the other with the probe simulator and this test: fourteen runs took the next reading
+in 76-92 % of the cycles (mean period 107-125 ms, max 200-314 ms). The figures are printed and
 written to load_figures.json; docs/safety.md has them.
 """
 import json

@@ -178,6 +178,7 @@ def test_params_defaults_and_clock_dependent_bounds():
     s = read_params({}, use_sim_time=True, clock_step=0.005)
     assert s["max_js_age"] == pytest.approx(0.4) and s["reading_timeout"] == pytest.approx(4.0)
     assert s["stream_margin"] == pytest.approx(0.012)
+    assert p["stream_min_spacing"] == pytest.approx(0.5)
     g = read_params({"max_js_age": 0.05, "auto_confirm": "true", "dry_run": 1, "rate": 20,
                      "start_joints": "[0, 0, 0.1, 0, 0, 0]", "policy": "", "activity_scale": ""})
     assert g["max_cp_age"] == 0.05 and g["auto_confirm"] is True and g["dry_run"] is True
@@ -197,6 +198,7 @@ def test_params_defaults_and_clock_dependent_bounds():
     ({"noise": "gauss"}, "~noise"),
     ({"rate": 200, "servo_rate": 100}, "~servo_rate"),
     ({"max_js_age": 0.0}, "~max_js_age"),
+    ({"stream_min_spacing": 1.5}, "~stream_min_spacing: 1.5 is out of range"),
     ({"config": ["a"]}, "~config: expected a string"),
 ])
 def test_params_errors_name_the_parameter_and_the_fix(private, words):
@@ -283,3 +285,12 @@ def test_read_line_stops_waiting_on_shutdown():
     assert polls["n"] == 3
     os.close(r)
     os.close(w)
+
+
+def test_ros_evaluate_passes_node_parameters_as_given():
+    from dvrk_radioguide.ros.ros_evaluate import _node_params
+
+    assert _node_params(["stream_min_spacing=1", " rate = 20 "]) == {"stream_min_spacing": "1", "rate": "20"}
+    assert _node_params([]) == {}
+    with pytest.raises(SystemExit):
+        _node_params(["stream_min_spacing"])

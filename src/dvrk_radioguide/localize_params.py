@@ -59,6 +59,9 @@ PARAMS = collections.OrderedDict([
     ("max_rejected_js", Param("int", 3, "measured_js samples rejected in a row before the run aborts", 1, 1000)),
     ("stream_margin", Param("float", None, "the last setpoint leaves this long before the reading (s; "
                                            "default 2 ms + 2 clock steps on simulated time)", 0.0, 1.0)),
+    ("stream_min_spacing", Param("float", 0.5, "a late decision's setpoints may be squeezed down to this fraction "
+                                               "of the nominal spacing (1: never; the envelope's speeds bound it "
+                                               "too)", 0.1, 1.0)),
     ("reading_topic", Param("str", "/gamma_probe/reading", "dvrk_radioguide/ProbeReading topic", None, None)),
     ("bag", Param("bool", True, "write run.bag", None, None)),
     ("bag_joint_rate", Param("float", 100.0, "largest rate (Hz) of the measured_js samples run.bag keeps", 1.0, 10000.0)),

@@ -180,6 +180,7 @@ class LocalizeNode(object):
         self.print_every = p["print_every"]
         self.reading_topic = p["reading_topic"]
         self.stream_margin = p["stream_margin"]
+        self.stream_min_spacing = p["stream_min_spacing"]
 
         # Start pose and step caps (config/episodes.yaml, as the evaluation).
         ep_path = p["episodes_config"] or cfg_mod.package_file(*episodes_mod.CONFIG_FILE)
@@ -704,7 +705,8 @@ class LocalizeNode(object):
                 raise RunAborted(str(exc), EXIT_ROBOT, "servo_jump")
             fraction = self.envelope.step_fraction(last_cmd, q_next, self.ticks)
             times = servo_schedule(rospy.get_rostime().to_sec(), next_reading, self.ticks, servo_period,
-                                   margin=self.stream_margin, rate_fraction=fraction)
+                                   margin=self.stream_margin, min_spacing=self.stream_min_spacing,
+                                   rate_fraction=fraction)
             for i, sp in enumerate(setpoints):
                 now = rospy.get_rostime().to_sec()
                 if now - times[i] > 0.5 * servo_period:
@@ -712,7 +714,8 @@ class LocalizeNode(object):
                     # decision's would be (squeezed to end before the reading if the envelope's
                     # speeds allow, else at the nominal spacing), never sent in a burst.
                     times[i:] = servo_schedule(now, next_reading, self.ticks - i, servo_period,
-                                               margin=self.stream_margin, rate_fraction=fraction)
+                                               margin=self.stream_margin, min_spacing=self.stream_min_spacing,
+                                               rate_fraction=fraction)
                     self.node_counts["stream_retimed"] += 1
                 self._sleep_until(times[i])
                 self._watchdog("the localisation (servo stream)")

@@ -31,8 +31,21 @@ def _build_parser():
     p.add_argument("--port", type=int, default=11611, help="port of the ROS master started for this run")
     p.add_argument("--out", default=os.path.join("results", "ros_evaluation"), help="output folder")
     p.add_argument("--no-batched", action="store_true", help="skip the batched evaluation beside")
+    p.add_argument("--node-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a private parameter of every hybrid_localize.py run (repeatable), e.g. stream_min_spacing=1")
     p.add_argument("--timeout-s", type=float, default=900.0, help="wall-clock limit per episode")
     return p
+
+
+def _node_params(items):
+    """``["name=value", ...]`` as a dict (values passed to the node as given)."""
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise SystemExit("--node-param wants NAME=VALUE, got %r" % item)
+        out[name.strip()] = value.strip()
+    return out
 
 
 def _results(scores, targets):
@@ -89,7 +102,8 @@ def main(argv=None, print_fn=print):
             time.sleep(0.5)
         rospy.init_node("ros_evaluate", disable_signals=True)
         runner = StackEpisodes(args.mode, os.path.join(args.out, "records"),
-                               node_params={"noise": args.noise}, timeout_s=args.timeout_s,
+                               node_params=dict(_node_params(args.node_param), noise=args.noise),
+                               timeout_s=args.timeout_s,
                                start_tip=start_tip, radius_mm=setup.radius_mm,
                                max_phase1_steps=setup.max_phase1_steps, max_phase2_steps=setup.max_phase2_steps)
         for i, target in enumerate(targets):
