@@ -47,9 +47,10 @@ def test_a_compressed_stream_is_never_faster_than_the_envelope_allows(offset, co
     q_out, _ = ENV.filter(q_current, command)
     if q_out is None:
         return
-    fraction = ENV.step_fraction(q_current, q_out, 10)
+    stream = servo_setpoints(q_current, q_out, 10)
+    fraction = ENV.step_fraction(q_current, stream)
     times = servo_schedule(10.0 + late, 10.1, 10, 0.01, margin=0.002, rate_fraction=fraction)
-    setpoints = np.vstack([q_current, servo_setpoints(q_current, q_out, 10)])
+    setpoints = np.vstack([q_current, stream])
     # The previous stream's last setpoint left a cycle before this one's is due (10.098 - 0.1).
     dt = np.diff(np.concatenate([[9.998], times]))
     assert np.all(dt >= 0.005 - 1e-12)

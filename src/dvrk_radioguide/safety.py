@@ -112,21 +112,19 @@ class SafetyEnvelope(object):
             return False
         return self.in_box(tip_out, slack=1e-7)
 
-    def step_fraction(self, q_from, q_to, ticks=10):
-        """The step's largest share of a cycle's allowance, as the node streams it (``ticks``
-        setpoints linearly interpolated in joint space): max over the joints of
+    def step_fraction(self, q_from, setpoints):
+        """The step's largest share of a cycle's allowance, as the node streams it: ``setpoints``
+        (ticks, 6) from ``q_from`` (excluded) to the goal. Max over the joints of
         |dq| / max_joint_step, and over the ticks of ``ticks`` x the tip's move in that tick /
         (max_tip_speed x cycle). Streamed at that fraction of the nominal tick spacing or slower,
         no joint and no tick's tip chord moves faster than the envelope's speeds."""
-        from .joint_model import interpolate_setpoints
-
         q_from = np.asarray(q_from, dtype=float).reshape(-1)
-        q_to = np.asarray(q_to, dtype=float).reshape(-1)
-        joints = float(np.max(np.abs(q_to - q_from) / self.max_step))
-        path = np.vstack([q_from[None], interpolate_setpoints(q_from, q_to, int(ticks))])
+        path = np.vstack([q_from[None], np.asarray(setpoints, dtype=float).reshape(-1, 6)])
+        ticks = len(path) - 1
+        joints = float(np.max(np.abs(path[-1] - q_from) / self.max_step))
         tips = np.array([self._tip(q) for q in path])
         tick = float(np.max(np.linalg.norm(np.diff(tips, axis=0), axis=1)))
-        return max(joints, tick * int(ticks) / self.max_tip_step)
+        return max(joints, tick * ticks / self.max_tip_step)
 
     def filter(self, q_current, q_command):
         """``(q_safe or None, Verdict)``: the setpoint to send, clipped, or None (send nothing)."""

@@ -696,14 +696,14 @@ class LocalizeNode(object):
             wanted = last_stamp + period - 0.25 * min(period, probe_t)
             with self._lock:
                 recent = self._reading_stamps[-10:] or [last_stamp]
-            next_reading = next_reading_time(recent, max(wanted, last_stamp + 1e-6), probe_t)
+            next_reading = next_reading_time(recent, wanted, probe_t)
             try:
                 setpoints = servo_setpoints(last_cmd, q_next, self.ticks)
                 # A dry run's arm stands still: its stream is checked against the pose it would have.
                 check_servo_jump(last_cmd if self.dry_run else q_now, setpoints[0], last_cmd)
             except LocalizeError as exc:
                 raise RunAborted(str(exc), EXIT_ROBOT, "servo_jump")
-            fraction = self.envelope.step_fraction(last_cmd, q_next, self.ticks)
+            fraction = self.envelope.step_fraction(last_cmd, setpoints)
             times = servo_schedule(rospy.get_rostime().to_sec(), next_reading, self.ticks, servo_period,
                                    margin=self.stream_margin, min_spacing=self.stream_min_spacing,
                                    rate_fraction=fraction)
