@@ -2,4 +2,7 @@
 from setuptools import setup
 from catkin_pkg.python_setup import generate_distutils_setup
 
-setup(**generate_distutils_setup(packages=["dvrk_radioguide", "dvrk_radioguide.ros"], package_dir={"": "src"}))
+PACKAGES = ["dvrk_radioguide"] + ["dvrk_radioguide." + sub for sub in (
+    "robot", "probe", "control", "sim", "learning", "run", "ros")]
+
+setup(**generate_distutils_setup(packages=PACKAGES, package_dir={"": "src"}))

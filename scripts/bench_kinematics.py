@@ -11,9 +11,9 @@ import time
 import numpy as np
 import torch
 
-from dvrk_radioguide import psm_model
-from dvrk_radioguide.batched_kinematics import BatchedPsmKinematics
-from dvrk_radioguide.kinematics import PsmKinematics
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.robot.batched_kinematics import BatchedPsmKinematics
+from dvrk_radioguide.robot.kinematics import PsmKinematics
 
 BIG_BATCH = 4096
 

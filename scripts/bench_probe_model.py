@@ -17,9 +17,9 @@ except ImportError:  # run from a checkout without the package on the path
 
 import numpy as np
 
-from dvrk_radioguide.counting_noise import NoiseModel
-from dvrk_radioguide.cps_filter import BatchedCpsKalman, CpsKalmanFilter, MeasurementVariance
-from dvrk_radioguide.probe_model import ProbeParams, expected_cps
+from dvrk_radioguide.probe.counting_noise import NoiseModel
+from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman, CpsKalmanFilter, MeasurementVariance
+from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps
 
 BATCH = 4096
 

@@ -26,12 +26,12 @@ import time
 import numpy as np
 import torch
 
-from dvrk_radioguide import episodes
-from dvrk_radioguide.cps_filter import BatchedCpsKalman
-from dvrk_radioguide.modes import make_controller
-from dvrk_radioguide.policy_modes import policy_file
-from dvrk_radioguide.observation import ObservationBuilder
-from dvrk_radioguide.sim import BatchedSimulator, default_kinematics
+from dvrk_radioguide.sim import episodes
+from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
+from dvrk_radioguide.control.modes import make_controller
+from dvrk_radioguide.control.policy_modes import policy_file
+from dvrk_radioguide.control.observation import ObservationBuilder
+from dvrk_radioguide.sim.simulator import BatchedSimulator, default_kinematics
 
 
 def _percentiles(values):
@@ -80,7 +80,7 @@ def controller_step_ops(episodes_n=1, sigma_mm=50.0, seed=0):
     by kind: {'scan', 'policy', 'round_end', 'refit'} -> (steps, ops per step)."""
     from torch.autograd import profiler
 
-    from dvrk_radioguide import modes
+    from dvrk_radioguide.control import modes
 
     counts, steps = {}, {}
     act = modes.EnvelopedController.act
@@ -106,8 +106,8 @@ def controller_step_ops(episodes_n=1, sigma_mm=50.0, seed=0):
 
 
 def training_steps_per_s(envs=256, steps=40, seed=0):
-    from dvrk_radioguide.policy import load_policy
-    from dvrk_radioguide.training_env import TrainingEnv
+    from dvrk_radioguide.control.policy import load_policy
+    from dvrk_radioguide.learning.training_env import TrainingEnv
 
     env = TrainingEnv(envs, seed=seed)
     policy = load_policy(policy_file("policies/hybrid_ppo.pt"))

@@ -19,10 +19,10 @@ import time
 import numpy as np
 import torch
 
-from dvrk_radioguide import episodes, evaluation
-from dvrk_radioguide.cps_filter import BatchedCpsKalman
-from dvrk_radioguide.observation import ObservationBuilder
-from dvrk_radioguide.sim import BatchedSimulator, default_kinematics
+from dvrk_radioguide.sim import episodes, evaluation
+from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
+from dvrk_radioguide.control.observation import ObservationBuilder
+from dvrk_radioguide.sim.simulator import BatchedSimulator, default_kinematics
 
 SIZES = (64, 1024, 4096)
 
@@ -63,7 +63,7 @@ def sim_rate(n, dtype, device, steps, noise="poisson"):
 
 def controller_step_times(steps, device):
     """Seconds per ``act`` of the 'scan' controller at batch size 1 over ``steps`` control cycles."""
-    from dvrk_radioguide.modes import make_controller
+    from dvrk_radioguide.control.modes import make_controller
 
     setup = episodes.EpisodeSetup.from_config()
     setting = setup.noise_setting("paper")

@@ -2,7 +2,7 @@
 """Evaluate localisation modes in the batched simulator (the paper's protocol); see docs/episodes.md."""
 import sys
 
-from dvrk_radioguide.evaluation import main
+from dvrk_radioguide.sim.evaluation import main
 
 if __name__ == "__main__":
     main()

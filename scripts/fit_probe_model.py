@@ -10,10 +10,10 @@ import os
 import sys
 
 try:
-    from dvrk_radioguide.probe_fit import main
+    from dvrk_radioguide.probe.probe_fit import main
 except ImportError:  # run from a checkout without the package on the path
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "src"))
-    from dvrk_radioguide.probe_fit import main
+    from dvrk_radioguide.probe.probe_fit import main
 
 if __name__ == "__main__":
     sys.exit(main())

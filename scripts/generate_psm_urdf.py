@@ -7,7 +7,8 @@ Usage: generate_psm_urdf.py [--output PATH] [--check]
 import argparse
 import sys
 
-from dvrk_radioguide import config, kinematics
+from dvrk_radioguide import config
+from dvrk_radioguide.robot import kinematics
 
 
 def main(argv=None):

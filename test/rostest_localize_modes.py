@@ -21,7 +21,8 @@ import rostest
 
 from visualization_msgs.msg import MarkerArray
 
-from dvrk_radioguide import episodes, run_record
+from dvrk_radioguide.run import run_record
+from dvrk_radioguide.sim import episodes
 from dvrk_radioguide.ros.stack_episodes import StackEpisodes
 
 PKG = "dvrk_radioguide"
@@ -35,10 +36,10 @@ BAG_TOPICS = ("/PSM1/servo_jp", "/PSM1/move_jp", "/PSM1/measured_js", "/PSM1/ope
 def mode_unavailable(mode):
     """None when ``mode`` can run here, else why not."""
     from dvrk_radioguide.config import package_file
-    from dvrk_radioguide.modes import MODES, controller_config
+    from dvrk_radioguide.control.modes import MODES, controller_config
 
     if mode not in MODES:
-        return "mode %s is not registered in dvrk_radioguide.modes yet" % mode
+        return "mode %s is not registered in dvrk_radioguide.control.modes yet" % mode
     section = controller_config(None).get(mode, {})
     path = section.get("policy_path")
     if path:

@@ -19,7 +19,7 @@ from std_msgs.msg import String
 
 from dvrk_radioguide.ros.arm_client import ArmClient
 from dvrk_radioguide.ros.crtk import StringStamped
-from dvrk_radioguide.run_record import read_summary
+from dvrk_radioguide.run.run_record import read_summary
 
 from rostest_helpers import Recorder, wait_until
 

@@ -16,9 +16,9 @@ import rostest
 from geometry_msgs.msg import PoseStamped
 from sensor_msgs.msg import JointState
 
-from dvrk_radioguide import psm_model
-from dvrk_radioguide.dh_kinematics import fk_dh
-from dvrk_radioguide.kinematics import rotation_angle
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.robot.dh_kinematics import fk_dh
+from dvrk_radioguide.robot.kinematics import rotation_angle
 from dvrk_radioguide.ros.arm_client import ArmClient
 from dvrk_radioguide.ros.crtk import OperatingState
 

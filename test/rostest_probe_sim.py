@@ -15,9 +15,9 @@ import rospy
 import rostest
 from geometry_msgs.msg import PointStamped
 
-from dvrk_radioguide.kinematics import PsmKinematics
+from dvrk_radioguide.robot.kinematics import PsmKinematics
 from dvrk_radioguide.msg import ProbeReading
-from dvrk_radioguide.probe_model import ProbeParams, expected_cps
+from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps
 from dvrk_radioguide.ros.arm_client import ArmClient
 from dvrk_radioguide.ros.probe_sim_node import GROUND_TRUTH_TOPIC, READING_TOPIC
 

@@ -4,11 +4,11 @@ import math
 import pytest
 import torch
 
-from dvrk_radioguide.angle_module import ANGLE_MODULE_SCHEMA, AngleModule, AngleModuleError
+from dvrk_radioguide.control.angle_module import ANGLE_MODULE_SCHEMA, AngleModule, AngleModuleError
 from dvrk_radioguide.config import validate_section
-from dvrk_radioguide.counting_noise import NoiseModel
-from dvrk_radioguide.probe_model import ProbeParams, detection_geometry, expected_cps
-from dvrk_radioguide.scanner import rot_x, rot_y
+from dvrk_radioguide.probe.counting_noise import NoiseModel
+from dvrk_radioguide.probe.probe_model import ProbeParams, detection_geometry, expected_cps
+from dvrk_radioguide.control.scanner import rot_x, rot_y
 
 F64 = torch.float64
 

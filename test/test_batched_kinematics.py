@@ -4,9 +4,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from dvrk_radioguide import dh_kinematics, psm_model
-from dvrk_radioguide.batched_kinematics import BatchedPsmKinematics
-from dvrk_radioguide.kinematics import PsmKinematics
+from dvrk_radioguide.robot import dh_kinematics, psm_model
+from dvrk_radioguide.robot.batched_kinematics import BatchedPsmKinematics
+from dvrk_radioguide.robot.kinematics import PsmKinematics
 
 
 def random_q(rng, n):

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from dvrk_radioguide.config import ConfigError
-from dvrk_radioguide.counting_noise import NoiseModel, NoiseModelError
+from dvrk_radioguide.probe.counting_noise import NoiseModel, NoiseModelError
 
 N = 200000  # samples for the statistical checks
 

@@ -4,14 +4,14 @@ import pytest
 import torch
 
 from dvrk_radioguide.config import ConfigError
-from dvrk_radioguide.counting_noise import NoiseModel
-from dvrk_radioguide.cps_filter import (
+from dvrk_radioguide.probe.counting_noise import NoiseModel
+from dvrk_radioguide.probe.cps_filter import (
     BatchedCpsKalman,
     CpsFilterError,
     CpsKalmanFilter,
     MeasurementVariance,
 )
-from dvrk_radioguide.probe_model import load_probe_config
+from dvrk_radioguide.probe.probe_model import load_probe_config
 
 DWELL = 0.1
 POISSON = NoiseModel("poisson", dwell_s=DWELL)

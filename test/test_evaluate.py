@@ -10,11 +10,13 @@ import pytest
 import torch
 import yaml
 
-from dvrk_radioguide import config, episodes, psm_model
-from dvrk_radioguide.controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
-from dvrk_radioguide.evaluation import (END_CAP, END_DONE, END_FAULT, EvaluationError, run_episodes, score,
+from dvrk_radioguide import config
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.sim import episodes
+from dvrk_radioguide.control.controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
+from dvrk_radioguide.sim.evaluation import (END_CAP, END_DONE, END_FAULT, EvaluationError, run_episodes, score,
                                         wilson_interval)
-from dvrk_radioguide.kinematics import PsmKinematics
+from dvrk_radioguide.robot.kinematics import PsmKinematics
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 
@@ -313,7 +315,7 @@ def test_evaluate_script_end_to_end(tmp_path):
     (["--sigma-abs", "-1"], "--sigma-abs"),
 ])
 def test_bad_arguments_exit_2(tmp_path, capsys, args, message):
-    from dvrk_radioguide import evaluation
+    from dvrk_radioguide.sim import evaluation
 
     with pytest.raises(SystemExit) as exc:
         evaluation.main(args + ["--out", str(tmp_path / "x"), "--no-progress"])

@@ -12,17 +12,18 @@ import numpy as np
 import pytest
 import torch
 
-from dvrk_radioguide import batched_kinematics, episodes, psm_model
-from dvrk_radioguide.angle_module import FD_STEP_RAD, AngleModule
-from dvrk_radioguide.cps_filter import BatchedCpsKalman
-from dvrk_radioguide.modes import controller_config, make_controller
-from dvrk_radioguide.observation import ObservationBuilder
-from dvrk_radioguide.policy import load_policy, sequential_forward
-from dvrk_radioguide.policy_modes import policy_file
-from dvrk_radioguide.probe_model import angle_factor, detection_geometry, expected_cps_dist_angle, geometric_term
-from dvrk_radioguide.safety import STATUS_CLIPPED, STATUS_OK, STATUS_REFUSED, BatchedSafetyEnvelope, \
+from dvrk_radioguide.robot import batched_kinematics, psm_model
+from dvrk_radioguide.sim import episodes
+from dvrk_radioguide.control.angle_module import FD_STEP_RAD, AngleModule
+from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
+from dvrk_radioguide.control.modes import controller_config, make_controller
+from dvrk_radioguide.control.observation import ObservationBuilder
+from dvrk_radioguide.control.policy import load_policy, sequential_forward
+from dvrk_radioguide.control.policy_modes import policy_file
+from dvrk_radioguide.probe.probe_model import angle_factor, detection_geometry, expected_cps_dist_angle, geometric_term
+from dvrk_radioguide.control.safety import STATUS_CLIPPED, STATUS_OK, STATUS_REFUSED, BatchedSafetyEnvelope, \
     load_safety_config
-from dvrk_radioguide.sim import BatchedSimulator, default_kinematics
+from dvrk_radioguide.sim.simulator import BatchedSimulator, default_kinematics
 
 torch.set_num_threads(1)
 

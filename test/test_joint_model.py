@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from dvrk_radioguide import psm_model
+from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.config import load_yaml, package_file, validate_section
-from dvrk_radioguide.joint_model import (
+from dvrk_radioguide.robot.joint_model import (
     DEFAULT_BANDWIDTH_HZ, DEFAULT_DT, DEFAULT_LATENCY_S, JOINT_MODEL_SCHEMA, MoveJpTrajectory, ServoJointModel,
     interpolate_setpoints,
 )

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dvrk_radioguide import config, dh_kinematics, kinematics, psm_model, urdf_kdl
-from dvrk_radioguide.kinematics import IKError, PsmKinematics
+from dvrk_radioguide import config
+from dvrk_radioguide.robot import dh_kinematics, kinematics, psm_model, urdf_kdl
+from dvrk_radioguide.robot.kinematics import IKError, PsmKinematics
 
 LND = "LARGE_NEEDLE_DRIVER:400006"
 # measured_cp of the dVRK's own simulated PSM console (Large Needle Driver), see dvrk_interface.md

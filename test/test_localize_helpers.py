@@ -9,14 +9,14 @@ import os
 import numpy as np
 import pytest
 
-from dvrk_radioguide import psm_model
-from dvrk_radioguide.localize_tools import (LocalizeError, check_servo_jump, cone_segments, estimate_geometry,
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.run.localize_tools import (LocalizeError, check_servo_jump, cone_segments, estimate_geometry,
                                             heat_colour, next_reading_time, retract_pose, servo_schedule, servo_setpoints,
                                             ticks_per_decision)
-from dvrk_radioguide.operator_console import (OperatorAbort, Prompter, format_step_line, format_summary,
+from dvrk_radioguide.run.operator_console import (OperatorAbort, Prompter, format_step_line, format_summary,
                                               parse_answer, stdin_is_console)
-from dvrk_radioguide import run_record
-from dvrk_radioguide.run_record import (END_CAP, END_DONE, END_FAULT, RunRecordError, StepLog, make_summary,
+from dvrk_radioguide.run import run_record
+from dvrk_radioguide.run.run_record import (END_CAP, END_DONE, END_FAULT, RunRecordError, StepLog, make_summary,
                                         new_record_dir, period_stats, read_steps, read_summary, score_record,
                                         validate_summary, write_summary)
 
@@ -324,7 +324,7 @@ def test_score_record_like_the_evaluation():
 
 
 def test_report_png(tmp_path):
-    from dvrk_radioguide.run_report import write_report
+    from dvrk_radioguide.run.run_report import write_report
 
     log = StepLog()
     for k in range(30):

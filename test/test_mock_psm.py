@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from dvrk_radioguide import psm_model
-from dvrk_radioguide.joint_model import MoveJpTrajectory, ServoJointModel
-from dvrk_radioguide.mock_psm import GOAL_REACHED, MockPsm
-from dvrk_radioguide.operating_state import ERROR, OPERATING_STATE, WARNING
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.robot.joint_model import MoveJpTrajectory, ServoJointModel
+from dvrk_radioguide.robot.mock_psm import GOAL_REACHED, MockPsm
+from dvrk_radioguide.robot.operating_state import ERROR, OPERATING_STATE, WARNING
 
 DT = 0.01
 HOME = psm_model.HOME_JP

@@ -8,13 +8,13 @@ import os
 import numpy as np
 import pytest
 
-from dvrk_radioguide import psm_model
+from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.config import ConfigError
-from dvrk_radioguide.localize_params import PARAMS, ParamError, read_params
-from dvrk_radioguide.localize_tools import (ARM_COMMAND_TOPICS, JointStateValidator, LocalizeError, arm_topic,
+from dvrk_radioguide.run.params import PARAMS, ParamError, read_params
+from dvrk_radioguide.run.localize_tools import (ARM_COMMAND_TOPICS, JointStateValidator, LocalizeError, arm_topic,
                                             check_arm_name, watchdog)
-from dvrk_radioguide.operator_console import read_line
-from dvrk_radioguide.run_record import ABORT_KINDS, RunRecordError, make_summary, validate_summary
+from dvrk_radioguide.run.operator_console import read_line
+from dvrk_radioguide.run.run_record import ABORT_KINDS, RunRecordError, make_summary, validate_summary
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SRC = os.path.join(os.path.dirname(HERE), "src", "dvrk_radioguide")

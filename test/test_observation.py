@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 import torch
 
-from dvrk_radioguide import psm_model
-from dvrk_radioguide.batched_kinematics import BatchedPsmKinematics
-from dvrk_radioguide.cps_filter import BatchedCpsKalman
-from dvrk_radioguide.kinematics import PsmKinematics
-from dvrk_radioguide.observation import ObservationBuilder, ObservationError, ProbeHistory
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.robot.batched_kinematics import BatchedPsmKinematics
+from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
+from dvrk_radioguide.robot.kinematics import PsmKinematics
+from dvrk_radioguide.control.observation import ObservationBuilder, ObservationError, ProbeHistory
 
 N = 5
 

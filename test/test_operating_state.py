@@ -1,7 +1,7 @@
 """Tests of the dVRK operating state machine (pure, clock-driven)."""
 import pytest
 
-from dvrk_radioguide.operating_state import (
+from dvrk_radioguide.robot.operating_state import (
     ACCEPTED, COMMANDS, DISABLED, ENABLED, ERROR, FAULT, OPERATING_STATE, PAUSED, STATUS, UNDEFINED, WARNING,
     Event, OperatingState, PsmStateMachine, tracking_error_text,
 )

@@ -6,16 +6,16 @@ import math
 import pytest
 import torch
 
-from dvrk_radioguide import episodes
-from dvrk_radioguide.controller import PHASE_POLICY, PHASE_SCAN
-from dvrk_radioguide.evaluation import run_episodes, score
-from dvrk_radioguide.modes import load_controller_config, make_controller
-from dvrk_radioguide.policy import (CODE_VERSION, PolicyError, load_policy, make_policy, observation_size,
+from dvrk_radioguide.sim import episodes
+from dvrk_radioguide.control.controller import PHASE_POLICY, PHASE_SCAN
+from dvrk_radioguide.sim.evaluation import run_episodes, score
+from dvrk_radioguide.control.modes import load_controller_config, make_controller
+from dvrk_radioguide.control.policy import (CODE_VERSION, PolicyError, load_policy, make_policy, observation_size,
                                     save_policy)
-from dvrk_radioguide.policy_modes import HybridController, policy_file
-from dvrk_radioguide.rewards import REWARD_SCHEMA, Reward, RewardError
-from dvrk_radioguide.sim import default_kinematics
-from dvrk_radioguide.training_env import TrainingEnv, load_policy_config
+from dvrk_radioguide.control.policy_modes import HybridController, policy_file
+from dvrk_radioguide.learning.rewards import REWARD_SCHEMA, Reward, RewardError
+from dvrk_radioguide.sim.simulator import default_kinematics
+from dvrk_radioguide.learning.training_env import TrainingEnv, load_policy_config
 
 torch.set_num_threads(1)
 
@@ -139,9 +139,9 @@ def test_training_env_and_robot_controller_build_the_same_observation():
 
 def test_observation_does_not_depend_on_the_activity():
     """Same geometry, readings scaled with the activity: the policy sees the same vector."""
-    from dvrk_radioguide.policy import PolicyObservation
-    from dvrk_radioguide.controller import Observation
-    from dvrk_radioguide.angle_module import AngleEstimate
+    from dvrk_radioguide.control.policy import PolicyObservation
+    from dvrk_radioguide.control.controller import Observation
+    from dvrk_radioguide.control.angle_module import AngleEstimate
 
     pc = load_policy_config()
     kin = default_kinematics()

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from dvrk_radioguide.counting_noise import NoiseModel
-from dvrk_radioguide.probe_fit import (
+from dvrk_radioguide.probe.counting_noise import NoiseModel
+from dvrk_radioguide.probe.probe_fit import (
     CalibrationError,
     calibration_geometry,
     fit_probe_model,
@@ -16,7 +16,7 @@ from dvrk_radioguide.probe_fit import (
     read_calibration_csv,
     write_calibration_csv,
 )
-from dvrk_radioguide.probe_model import ProbeParams, expected_cps_dist_angle
+from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps_dist_angle
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
 SCRIPT = os.path.join(ROOT, "scripts", "fit_probe_model.py")

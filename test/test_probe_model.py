@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dvrk_radioguide.config import ConfigError
-from dvrk_radioguide.probe_model import (
+from dvrk_radioguide.probe.probe_model import (
     ProbeModelError,
     ProbeParams,
     angle_factor,

@@ -4,9 +4,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dvrk_radioguide import psm_model
-from dvrk_radioguide.kinematics import PsmKinematics
-from dvrk_radioguide.safety import SafetyEnvelope
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.robot.kinematics import PsmKinematics
+from dvrk_radioguide.control.safety import SafetyEnvelope
 
 START = np.array([0.0, 0.0, 0.08, 0.0, 0.0, 0.0])
 KIN = PsmKinematics.from_config()
@@ -41,7 +41,7 @@ def test_nothing_emitted_breaks_the_envelope(offset, command):
 def test_a_compressed_stream_is_never_faster_than_the_envelope_allows(offset, command, late):
     """What the node streams: the filtered step, scheduled for a decision ``late`` s after the
     reading. Every tick's joint and tip speed stays within the per-cycle limits over a cycle."""
-    from dvrk_radioguide.localize_tools import servo_schedule, servo_setpoints
+    from dvrk_radioguide.run.localize_tools import servo_schedule, servo_setpoints
 
     q_current = np.clip(START + np.asarray(offset) * [1, 1, 0.1, 1, 1, 1], ENV.lower, ENV.upper)
     q_out, _ = ENV.filter(q_current, command)
@@ -155,9 +155,9 @@ def test_unknown_config_key_is_an_error():
 # -- the batched envelope (what every make_controller controller is wrapped in) -------------------
 import torch  # noqa: E402
 
-from dvrk_radioguide.safety import (STATUS_CLIPPED, STATUS_OK, STATUS_REFUSED,  # noqa: E402
+from dvrk_radioguide.control.safety import (STATUS_CLIPPED, STATUS_OK, STATUS_REFUSED,  # noqa: E402
                                     BatchedSafetyEnvelope, load_safety_config)
-from dvrk_radioguide.sim import default_kinematics  # noqa: E402
+from dvrk_radioguide.sim.simulator import default_kinematics  # noqa: E402
 
 BKIN = default_kinematics(torch.float64, "cpu")
 
@@ -170,7 +170,7 @@ def make_batched(n, **section):
 
 
 def test_shipped_config_is_the_schema_default():
-    from dvrk_radioguide.safety import SAFETY_SCHEMA
+    from dvrk_radioguide.control.safety import SAFETY_SCHEMA
 
     assert load_safety_config() == {k: f.default for k, f in SAFETY_SCHEMA.items()}
 
@@ -212,10 +212,10 @@ def test_batched_filter_passes_small_commands_unchanged_and_counts():
 
 
 def test_every_controller_is_behind_the_envelope_and_a_refused_arm_stops():
-    from dvrk_radioguide.controller import Observation
-    from dvrk_radioguide.counting_noise import NoiseModel
-    from dvrk_radioguide.modes import EnvelopedController, make_controller
-    from dvrk_radioguide.probe_model import ProbeParams
+    from dvrk_radioguide.control.controller import Observation
+    from dvrk_radioguide.probe.counting_noise import NoiseModel
+    from dvrk_radioguide.control.modes import EnvelopedController, make_controller
+    from dvrk_radioguide.probe.probe_model import ProbeParams
 
     ctrl = make_controller("scan", 2, BKIN, ProbeParams(), NoiseModel("paper"))
     assert isinstance(ctrl, EnvelopedController) and ctrl.mode == "scan"

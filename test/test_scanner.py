@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from dvrk_radioguide import psm_model
-from dvrk_radioguide.batched_kinematics import BatchedPsmKinematics
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.robot.batched_kinematics import BatchedPsmKinematics
 from dvrk_radioguide.config import ConfigError, validate_section
-from dvrk_radioguide.cps_filter import BatchedCpsKalman
-from dvrk_radioguide.kinematics import PsmKinematics
-from dvrk_radioguide.modes import controller_config, load_controller_config
-from dvrk_radioguide.observation import ObservationBuilder
-from dvrk_radioguide.probe_model import ProbeParams, expected_cps_dist_angle
-from dvrk_radioguide.scanner import (SCANNER_SCHEMA, Scanner, ScannerError, blur_matrix, gaussian_blur,
+from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
+from dvrk_radioguide.robot.kinematics import PsmKinematics
+from dvrk_radioguide.control.modes import controller_config, load_controller_config
+from dvrk_radioguide.control.observation import ObservationBuilder
+from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps_dist_angle
+from dvrk_radioguide.control.scanner import (SCANNER_SCHEMA, Scanner, ScannerError, blur_matrix, gaussian_blur,
                                      implied_distance_mm, rot_x, rot_y, serpentine_order)
 
 F64 = torch.float64
@@ -239,7 +239,7 @@ def test_peak_rules_on_a_plateau_and_with_exact_ties(kin):
 def test_differences_below_the_noise_level_tie(kin):
     """With a noise model, cells within tie_noise_sd (3) sd of the top tie: a 0.1 cps bump on a
     flat 10 cps grid ('paper' noise: sd 0.21 cps there) keeps the centre; without one it wins."""
-    from dvrk_radioguide.counting_noise import NoiseModel
+    from dvrk_radioguide.probe.counting_noise import NoiseModel
 
     q0 = start_q()
     values = torch.full((25,), 10.0, dtype=F64)
@@ -337,7 +337,7 @@ def test_ik_failure_holds_position_and_drops_the_cell(kin):
 def test_turn_and_backtrack_actions(kin):
     """The actions a mode can choose at a round's end: TURN reorients without advancing and keeps
     alpha; BACKTRACK returns to the best round's peak pose and restarts from alpha0."""
-    from dvrk_radioguide.scanner import ACTION_BACKTRACK, ACTION_CONTINUE, ACTION_TURN
+    from dvrk_radioguide.control.scanner import ACTION_BACKTRACK, ACTION_CONTINUE, ACTION_TURN
 
     q0 = start_q()
     sc = Scanner(kin, ProbeParams(), 1, cfg())
@@ -430,9 +430,9 @@ def test_scanner_config_is_validated():
 # -- the scan mode (make_controller('scan')): scanning rounds all the way to the source --------
 
 def scan_episode(kin, n, distance_mm, noise_kind="paper", max_steps=None, seed=0, off_deg=30.0):
-    from dvrk_radioguide.counting_noise import NoiseModel
-    from dvrk_radioguide.modes import make_controller
-    from dvrk_radioguide.probe_model import expected_cps
+    from dvrk_radioguide.probe.counting_noise import NoiseModel
+    from dvrk_radioguide.control.modes import make_controller
+    from dvrk_radioguide.probe.probe_model import expected_cps
 
     params, noise = ProbeParams(), NoiseModel(noise_kind)
     q0 = start_q(n)
@@ -464,7 +464,7 @@ def scan_episode(kin, n, distance_mm, noise_kind="paper", max_steps=None, seed=0
 
 
 def test_scan_mode_reaches_and_declares_sources_at_30_mm(kin):
-    from dvrk_radioguide.controller import PHASE_DONE, PHASE_SCAN
+    from dvrk_radioguide.control.controller import PHASE_DONE, PHASE_SCAN
 
     ctrl, decisions, miss_mm = scan_episode(kin, 8, 30.0)
     last = decisions[-1]
@@ -490,8 +490,8 @@ def test_scan_mode_step_cap(kin):
 
 
 def test_make_controller_names_its_modes(kin):
-    from dvrk_radioguide.counting_noise import NoiseModel
-    from dvrk_radioguide.modes import ControllerError, make_controller
+    from dvrk_radioguide.probe.counting_noise import NoiseModel
+    from dvrk_radioguide.control.modes import ControllerError, make_controller
 
     with pytest.raises(ControllerError, match="unknown mode 'scna'"):
         make_controller("scna", 1, kin, ProbeParams(), NoiseModel("paper"))

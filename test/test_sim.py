@@ -4,12 +4,13 @@ import pytest
 import torch
 import yaml
 
-from dvrk_radioguide import config, psm_model
-from dvrk_radioguide.counting_noise import NoiseModel
-from dvrk_radioguide.joint_model import ServoJointModel, interpolate_setpoints
-from dvrk_radioguide.kinematics import PsmKinematics
-from dvrk_radioguide.probe_model import ProbeParams, expected_cps
-from dvrk_radioguide.sim import BatchedSimulator, SimulatorError, default_kinematics, load_joint_model
+from dvrk_radioguide import config
+from dvrk_radioguide.robot import psm_model
+from dvrk_radioguide.probe.counting_noise import NoiseModel
+from dvrk_radioguide.robot.joint_model import ServoJointModel, interpolate_setpoints
+from dvrk_radioguide.robot.kinematics import PsmKinematics
+from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps
+from dvrk_radioguide.sim.simulator import BatchedSimulator, SimulatorError, default_kinematics, load_joint_model
 
 TARGET = np.array([0.02, -0.01, -0.17])
 

@@ -4,12 +4,12 @@ import math
 import pytest
 import torch
 
-from dvrk_radioguide.angle_module import ANGLE_MODULE_SCHEMA, AngleEstimate, AngleModule
+from dvrk_radioguide.control.angle_module import ANGLE_MODULE_SCHEMA, AngleEstimate, AngleModule
 from dvrk_radioguide.config import validate_section
-from dvrk_radioguide.counting_noise import NoiseModel
-from dvrk_radioguide.probe_model import ProbeParams, expected_cps
-from dvrk_radioguide.scanner import blur_matrix, gaussian_blur, implied_distance_mm, rot_x, rot_y
-from dvrk_radioguide.stop_rule import STOP_RULE_SCHEMA, StopRule
+from dvrk_radioguide.probe.counting_noise import NoiseModel
+from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps
+from dvrk_radioguide.control.scanner import blur_matrix, gaussian_blur, implied_distance_mm, rot_x, rot_y
+from dvrk_radioguide.control.stop_rule import STOP_RULE_SCHEMA, StopRule
 
 F64 = torch.float64
 

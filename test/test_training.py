@@ -1,9 +1,9 @@
 """PPO end to end: a tiny seeded training run improves on the untrained policy; GAE by hand."""
 import torch
 
-from dvrk_radioguide.policy import make_policy
-from dvrk_radioguide.ppo import PPOTrainer, gae
-from dvrk_radioguide.training_env import TrainingEnv, load_policy_config
+from dvrk_radioguide.control.policy import make_policy
+from dvrk_radioguide.learning.ppo import PPOTrainer, gae
+from dvrk_radioguide.learning.training_env import TrainingEnv, load_policy_config
 
 torch.set_num_threads(1)
 

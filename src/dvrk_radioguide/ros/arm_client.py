@@ -36,8 +36,8 @@ from std_msgs.msg import String
 
 from std_msgs.msg import Empty
 
-from .. import psm_model
-from ..localize_tools import JointStateValidator, arm_topic, check_arm_name
+from ..robot import psm_model
+from ..run.localize_tools import JointStateValidator, arm_topic, check_arm_name
 from .crtk import OperatingState, StringStamped
 
 

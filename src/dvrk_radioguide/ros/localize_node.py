@@ -42,20 +42,20 @@ from std_msgs.msg import ColorRGBA, Float64, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from .. import config as cfg_mod
-from .. import episodes as episodes_mod
-from .. import psm_model
-from ..controller import PHASE_DONE, PHASE_NAMES, PHASE_POLICY, PHASE_SCAN
-from ..counting_noise import NoiseModel
-from ..cps_filter import BatchedCpsKalman
-from ..kinematics import IKError, PsmKinematics
-from ..localize_params import ParamError, read_params
-from ..localize_tools import (LocalizeError, check_servo_jump, cone_half_angle, cone_segments, estimate_geometry,
+from ..sim import episodes as episodes_mod
+from ..robot import psm_model
+from ..control.controller import PHASE_DONE, PHASE_NAMES, PHASE_POLICY, PHASE_SCAN
+from ..probe.counting_noise import NoiseModel
+from ..probe.cps_filter import BatchedCpsKalman
+from ..robot.kinematics import IKError, PsmKinematics
+from ..run.params import ParamError, read_params
+from ..run.localize_tools import (LocalizeError, check_servo_jump, cone_half_angle, cone_segments, estimate_geometry,
                               heat_colour, next_reading_time, retract_pose, servo_schedule, servo_setpoints,
                               ticks_per_decision, watchdog)
-from ..observation import ObservationBuilder
-from ..operator_console import OperatorAbort, Prompter, format_arm_state, format_step_line, format_summary
-from ..probe_model import ProbeParams
-from ..run_record import StepLog, file_sha256, make_summary, new_record_dir, period_stats, write_summary
+from ..control.observation import ObservationBuilder
+from ..run.operator_console import OperatorAbort, Prompter, format_arm_state, format_step_line, format_summary
+from ..probe.probe_model import ProbeParams
+from ..run.run_record import StepLog, file_sha256, make_summary, new_record_dir, period_stats, write_summary
 from .arm_client import ArmClient, CommandRefused, CommandsDisabled, StaleData
 from .crtk import OperatingState
 from dvrk_radioguide.msg import ProbeReading
@@ -124,7 +124,7 @@ class BagWriter(object):
 
 def _default_mode():
     """hybrid when it is registered and its policy file is there; else scan, with a warning."""
-    from ..modes import MODES, controller_config
+    from ..control.modes import MODES, controller_config
 
     if "hybrid" in MODES:
         try:
@@ -153,8 +153,8 @@ class LocalizeNode(object):
     """
 
     def __init__(self, params):
-        from ..modes import MODES, controller_config, make_controller
-        from ..safety import SafetyEnvelope, load_safety_config
+        from ..control.modes import MODES, controller_config, make_controller
+        from ..control.safety import SafetyEnvelope, load_safety_config
 
         torch.set_num_threads(1)  # 2 threads were 5x slower on a shared 2-core machine
         self.wall_start = time.time()
@@ -236,8 +236,8 @@ class LocalizeNode(object):
         safety_section = load_safety_config(self.safety_path)
 
         # Kinematics: the URDF for KDL, the probe transform of config/kinematics.yaml for both.
-        from .. import kinematics as kin_mod
-        from ..batched_kinematics import BatchedPsmKinematics
+        from ..robot import kinematics as kin_mod
+        from ..robot.batched_kinematics import BatchedPsmKinematics
 
         kin_path = p["kinematics_config"] or cfg_mod.package_file(*kin_mod.CONFIG_FILE)
         _existing(kin_path, "the kinematics config (~kinematics_config)", "give an existing file or leave it "
@@ -437,7 +437,7 @@ class LocalizeNode(object):
             h = self.arm.health()
             kind = "stale_js"
             if h["js_consecutive"] > 0 and h["js_rejection"] is not None:
-                from ..localize_tools import REJECT_KINDS
+                from ..run.localize_tools import REJECT_KINDS
 
                 kind = REJECT_KINDS[h["js_rejection"][0]]
             raise RunAborted("no valid joint state: %s" % exc, EXIT_ROBOT, kind)
@@ -993,7 +993,7 @@ class LocalizeNode(object):
         self.steps.write_csv(os.path.join(self.record_dir, "steps.csv"))
         write_summary(self.record_dir, summary)
         try:
-            from ..run_report import write_report
+            from ..run.run_report import write_report
 
             rounds = self.controller.scanner.rounds(0) if hasattr(self.controller, "scanner") else []
             write_report(os.path.join(self.record_dir, "report.png"), self.steps.arrays(), rounds, summary)

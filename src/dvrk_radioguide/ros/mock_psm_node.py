@@ -39,12 +39,12 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Empty, String
 
 from .. import config as cfg
-from .. import psm_model
-from ..joint_model import JOINT_MODEL_SCHEMA, ServoJointModel
-from ..kinematics import IKError, PsmKinematics, rotation_log
-from ..mock_psm import GOAL_REACHED, MockPsm
-from ..operating_state import ERROR, OPERATING_STATE, STATUS, WARNING
-from ..urdf_kdl import pose_matrix
+from ..robot import psm_model
+from ..robot.joint_model import JOINT_MODEL_SCHEMA, ServoJointModel
+from ..robot.kinematics import IKError, PsmKinematics, rotation_log
+from ..robot.mock_psm import GOAL_REACHED, MockPsm
+from ..robot.operating_state import ERROR, OPERATING_STATE, STATUS, WARNING
+from ..robot.urdf_kdl import pose_matrix
 from .arm_client import pose_to_matrix
 from .crtk import OperatingState, StringStamped
 

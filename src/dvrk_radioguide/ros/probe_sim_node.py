@@ -22,10 +22,10 @@ import rospy
 from geometry_msgs.msg import PointStamped, PoseStamped
 from std_msgs.msg import Float64, String
 
-from ..counting_noise import NoiseModel
-from ..kinematics import PsmKinematics
-from ..probe_model import ProbeParams
-from ..simulated_probe import SimulatedProbe
+from ..probe.counting_noise import NoiseModel
+from ..robot.kinematics import PsmKinematics
+from ..probe.probe_model import ProbeParams
+from ..probe.simulated_probe import SimulatedProbe
 from .arm_client import pose_to_matrix
 from dvrk_radioguide.msg import ProbeReading
 

@@ -49,7 +49,7 @@ def _node_params(items):
 
 
 def _results(scores, targets):
-    from ..evaluation import EpisodeResults
+    from ..sim.evaluation import EpisodeResults
 
     def col(name, dtype):
         return np.array([s[name] for s in scores], dtype=dtype)
@@ -65,8 +65,8 @@ def _results(scores, targets):
 
 def main(argv=None, print_fn=print):
     args = _build_parser().parse_args(argv)
-    from .. import episodes
-    from ..evaluation import evaluate, format_table, score
+    from ..sim import episodes
+    from ..sim.evaluation import evaluate, format_table, score
 
     os.makedirs(args.out, exist_ok=True)
     setup = episodes.EpisodeSetup.from_config()

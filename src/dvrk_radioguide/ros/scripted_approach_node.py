@@ -12,10 +12,10 @@ demo asks nothing and refuses to move a robot without it).
 import numpy as np
 import rospy
 
-from ..cps_filter import CpsKalmanFilter
-from ..counting_noise import NoiseModel
-from ..kinematics import IKError, PsmKinematics
-from .. import psm_model
+from ..probe.cps_filter import CpsKalmanFilter
+from ..probe.counting_noise import NoiseModel
+from ..robot.kinematics import IKError, PsmKinematics
+from ..robot import psm_model
 from .arm_client import ArmClient, StaleData
 from .probe_sim_node import READING_TOPIC, parse_target
 from dvrk_radioguide.msg import ProbeReading

@@ -16,7 +16,7 @@ import numpy as np
 import rospy
 from geometry_msgs.msg import PointStamped
 
-from .. import run_record
+from ..run import run_record
 from .crtk import OperatingState, StringStamped
 from .probe_sim_node import GROUND_TRUTH_TOPIC
 

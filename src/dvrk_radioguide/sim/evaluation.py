@@ -39,10 +39,10 @@ import numpy as np
 import torch
 
 from . import episodes as episodes_mod
-from .controller import PHASE_POLICY, PHASE_SCAN
-from .cps_filter import BatchedCpsKalman
-from .observation import ObservationBuilder
-from .sim import BatchedSimulator, SimulatorError, default_kinematics, resolve_device, resolve_dtype
+from ..control.controller import PHASE_POLICY, PHASE_SCAN
+from ..probe.cps_filter import BatchedCpsKalman
+from ..control.observation import ObservationBuilder
+from .simulator import BatchedSimulator, SimulatorError, default_kinematics, resolve_device, resolve_dtype
 
 MODES = ("scan", "drl", "hybrid")
 
@@ -89,7 +89,7 @@ def wilson_interval(successes, n, z=Z_95):
 def _factory():
     """``modes.make_controller``, imported when first needed (the modes arrive in stages)."""
     try:
-        from .modes import make_controller
+        from ..control.modes import make_controller
     except ImportError as exc:
         raise EvaluationError("no controllers available: dvrk_radioguide.modes cannot be imported (%s)" % exc)
     return make_controller

@@ -19,9 +19,10 @@ import math
 import numpy as np
 import torch
 
-from . import config, psm_model
-from .counting_noise import NoiseModel
-from .probe_model import ProbeParams
+from .. import config
+from ..robot import psm_model
+from ..probe.counting_noise import NoiseModel
+from ..probe.probe_model import ProbeParams
 
 CONFIG_FILE = ("config", "episodes.yaml")
 NOISE_NAMES = ("paper", "poisson")
@@ -136,7 +137,7 @@ class EpisodeSetup(object):
     def kinematics(self):
         """float64 CPU ``BatchedPsmKinematics`` used for the set-up (built on first use)."""
         if self._kinematics is None:
-            from .sim import default_kinematics
+            from .simulator import default_kinematics
 
             self._kinematics = default_kinematics(torch.float64, "cpu")
         return self._kinematics

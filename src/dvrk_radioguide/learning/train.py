@@ -18,8 +18,8 @@ import time
 import numpy as np
 import torch
 
-from .config import package_file
-from .policy import make_policy, policy_summary, save_policy
+from ..config import package_file
+from ..control.policy import make_policy, policy_summary, save_policy
 from .ppo import PPOTrainer
 from .rewards import REWARD_NAMES
 from .training_env import TrainingEnv, load_policy_config

@@ -27,11 +27,12 @@ import math
 import numpy as np
 import torch
 
-from . import config, psm_model
-from .batched_kinematics import BatchedPsmKinematics
-from .counting_noise import NoiseModel
-from .joint_model import JOINT_MODEL_SCHEMA, ServoJointModel, interpolate_setpoints
-from .probe_model import ProbeParams, detection_geometry, expected_cps_dist_angle
+from .. import config
+from ..robot import psm_model
+from ..robot.batched_kinematics import BatchedPsmKinematics
+from ..probe.counting_noise import NoiseModel
+from ..robot.joint_model import JOINT_MODEL_SCHEMA, ServoJointModel, interpolate_setpoints
+from ..probe.probe_model import ProbeParams, detection_geometry, expected_cps_dist_angle
 
 #: The robot node's control period (10 Hz); one simulator step.
 CONTROL_PERIOD_S = 0.1
@@ -80,7 +81,7 @@ def load_joint_model(path=None):
 
 def default_kinematics(dtype=torch.float64, device="cpu"):
     """``BatchedPsmKinematics`` with the probe transform of ``config/kinematics.yaml``."""
-    from .kinematics import PsmKinematics  # KDL; only needed to read the probe transform
+    from ..robot.kinematics import PsmKinematics  # KDL; only needed to read the probe transform
 
     return BatchedPsmKinematics.from_kinematics(PsmKinematics.from_config(), dtype=resolve_dtype(dtype),
                                                 device=resolve_device(device))

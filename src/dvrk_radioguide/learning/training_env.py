@@ -21,16 +21,16 @@ that pool.
 import numpy as np
 import torch
 
-from . import config as config_mod
-from . import episodes as episodes_mod
-from .config import Field
-from .cps_filter import BatchedCpsKalman
-from .modes import controller_config
-from .observation import ObservationBuilder
-from .policy import NETWORK_SCHEMA, OBSERVATION_SCHEMA
-from .policy_modes import HybridController
+from .. import config as config_mod
+from ..sim import episodes as episodes_mod
+from ..config import Field
+from ..probe.cps_filter import BatchedCpsKalman
+from ..control.modes import controller_config
+from ..control.observation import ObservationBuilder
+from ..control.policy import NETWORK_SCHEMA, OBSERVATION_SCHEMA
+from ..control.policy_modes import HybridController
 from .rewards import REWARD_SCHEMA, Reward
-from .sim import BatchedSimulator, default_kinematics
+from ..sim.simulator import BatchedSimulator, default_kinematics
 
 TRAINING_SCHEMA = {
     "envs": Field(int, 256, "simulated arms", low=1, high=1000000),

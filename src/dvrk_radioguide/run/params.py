@@ -11,7 +11,7 @@ import collections
 import difflib
 import math
 
-from .config import ConfigError
+from ..config import ConfigError
 from .localize_tools import LocalizeError, check_arm_name
 
 

@@ -15,10 +15,10 @@ import math
 
 import numpy as np
 
-from dvrk_radioguide.config import ConfigError, Field
-from dvrk_radioguide.counting_noise import NoiseModel
-from dvrk_radioguide.array_backend import array_ops, is_torch
-from dvrk_radioguide.probe_model import DEFAULT_CONFIG, load_probe_config
+from ..config import ConfigError, Field
+from .counting_noise import NoiseModel
+from ..array_backend import array_ops, is_torch
+from .probe_model import DEFAULT_CONFIG, load_probe_config
 
 KALMAN_SCHEMA = {
     "q": Field(float, 2.0, "process noise: variance of the rate's random walk, cps^2 per step", low=0.0),

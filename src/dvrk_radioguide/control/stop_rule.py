@@ -17,8 +17,8 @@ import math
 
 import torch
 
-from .config import Field
-from .probe_model import expected_cps_dist_angle
+from ..config import Field
+from ..probe.probe_model import expected_cps_dist_angle
 
 STOP_RULE_SCHEMA = {
     "max_distance_mm": Field(float, 3.0, "estimated source at most this far from the tip (mm)", low=0.0, high=100.0),

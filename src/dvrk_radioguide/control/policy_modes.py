@@ -32,7 +32,7 @@ import os
 import torch
 
 from .angle_module import AngleEstimate, AngleModule
-from .config import Field, package_file
+from ..config import Field, package_file
 from .controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Decision
 from .modes import ControllerError, PhaseOneController
 from .policy import PolicyError, PolicyObservation, load_policy

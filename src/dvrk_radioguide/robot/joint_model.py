@@ -39,8 +39,8 @@ import math
 import numpy as np
 
 from . import psm_model
-from .array_backend import strict_array_ops
-from .config import Field
+from ..array_backend import strict_array_ops
+from ..config import Field
 
 #: Defaults (see config/mock_psm.yaml for the reasons).
 DEFAULT_BANDWIDTH_HZ = 10.0

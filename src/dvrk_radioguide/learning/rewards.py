@@ -15,7 +15,7 @@ then weighted by ``lambda_f_signal_only``), ``composite`` all of them.
 """
 import torch
 
-from .config import Field
+from ..config import Field
 
 REWARD_NAMES = ("composite", "distance", "signal")
 

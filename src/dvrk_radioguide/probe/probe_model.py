@@ -28,8 +28,8 @@ import os
 
 import numpy as np
 
-from dvrk_radioguide.array_backend import array_ops, is_torch  # noqa: F401 (is_torch: re-exported)
-from dvrk_radioguide.config import ConfigError, load_config, package_file
+from ..array_backend import array_ops, is_torch  # noqa: F401 (is_torch: re-exported)
+from ..config import ConfigError, load_config, package_file
 
 #: config/probe.yaml: the probe model, the counting noise and the CPS Kalman filter.
 DEFAULT_CONFIG = package_file("config", "probe.yaml")
@@ -116,7 +116,7 @@ def _check_param(name, value, positive):
 
 
 def _schema():
-    from dvrk_radioguide.config import Field
+    from ..config import Field
 
     return {
         "l_mm": Field(float, 26.5, "detector interaction length l in mm (paper's fit)", low=0.01, high=1000.0),
@@ -133,8 +133,8 @@ PROBE_MODEL_SCHEMA = _schema()
 
 def probe_config_schemas():
     """Every section config/probe.yaml may hold, name -> schema."""
-    from dvrk_radioguide.counting_noise import NOISE_SCHEMA
-    from dvrk_radioguide.cps_filter import KALMAN_SCHEMA
+    from .counting_noise import NOISE_SCHEMA
+    from .cps_filter import KALMAN_SCHEMA
 
     return {"probe_model": PROBE_MODEL_SCHEMA, "noise": NOISE_SCHEMA, "kalman": KALMAN_SCHEMA}
 

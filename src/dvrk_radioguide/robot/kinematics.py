@@ -10,7 +10,8 @@ import math
 import numpy as np
 import PyKDL
 
-from . import config, psm_model, urdf_kdl
+from .. import config
+from . import psm_model, urdf_kdl
 from .dh_kinematics import check_q
 
 URDF_FILE = ("urdf", "psm_prograsp_probe.urdf")

@@ -44,7 +44,7 @@ import math
 
 import torch
 
-from .config import Field
+from ..config import Field
 from .observation import ProbeHistory
 
 #: What to do at the end of a round (``Scanner.command``'s ``round_action``):

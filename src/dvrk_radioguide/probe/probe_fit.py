@@ -14,9 +14,9 @@ import sys
 import numpy as np
 from scipy.optimize import least_squares
 
-from dvrk_radioguide.config import ConfigError
-from dvrk_radioguide.counting_noise import NoiseModel
-from dvrk_radioguide.probe_model import ProbeModelError, ProbeParams, expected_cps_dist_angle
+from ..config import ConfigError
+from .counting_noise import NoiseModel
+from .probe_model import ProbeModelError, ProbeParams, expected_cps_dist_angle
 
 COLUMNS = ("distance_mm", "lateral_mm", "cps")
 

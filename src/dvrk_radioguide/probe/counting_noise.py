@@ -15,9 +15,9 @@ import math
 
 import numpy as np
 
-from dvrk_radioguide.config import ConfigError, Field
-from dvrk_radioguide.array_backend import is_torch
-from dvrk_radioguide.probe_model import DEFAULT_CONFIG, load_probe_config
+from ..config import ConfigError, Field
+from ..array_backend import is_torch
+from .probe_model import DEFAULT_CONFIG, load_probe_config
 
 KINDS = ("none", "paper", "poisson")
 

@@ -19,7 +19,7 @@ import os
 import torch
 
 from .angle_module import ANGLE_MODULE_SCHEMA, AngleEstimate, AngleModule
-from .config import ConfigError, Field, load_config, package_file, validate_section
+from ..config import ConfigError, Field, load_config, package_file, validate_section
 from .controller import PHASE_DONE, PHASE_SCAN, Controller, Decision
 from .observation import ProbeHistory
 from .scanner import (ACTION_BACKTRACK, ACTION_CONTINUE, ACTION_HOLD, ACTION_TURN, SCANNER_SCHEMA, Scanner,

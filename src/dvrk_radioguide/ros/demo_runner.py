@@ -27,8 +27,8 @@ def run_folders(base):
 
 
 def main(argv=None, print_fn=print):
-    from .operator_console import format_summary
-    from .run_record import read_summary
+    from ..run.operator_console import format_summary
+    from ..run.run_record import read_summary
 
     args = list(sys.argv[1:] if argv is None else argv)
     if _arg_value(args, "auto_confirm") is None:

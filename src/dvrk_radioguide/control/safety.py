@@ -23,8 +23,8 @@ import math
 import numpy as np
 import torch
 
-from . import psm_model
-from .config import Field, load_config, package_file
+from ..robot import psm_model
+from ..config import Field, load_config, package_file
 
 CONFIG_FILE = ("config", "safety.yaml")
 
@@ -58,7 +58,7 @@ class SafetyEnvelope(object):
     """Joint limits with a margin, per-cycle step limits, tip speed and a Cartesian box."""
 
     def __init__(self, kinematics, section=None, control_period_s=0.1):
-        from .config import validate_section
+        from ..config import validate_section
 
         self.cfg = validate_section(section, SAFETY_SCHEMA, "safety.yaml: envelope")
         if not control_period_s > 0:
@@ -215,7 +215,7 @@ class BatchedSafetyEnvelope(object):
     HALVINGS = 40
 
     def __init__(self, kinematics, n, section=None, control_period_s=0.1):
-        from .config import validate_section
+        from ..config import validate_section
 
         self.cfg = validate_section(section, SAFETY_SCHEMA, "safety.yaml: envelope")
         if not control_period_s > 0:

@@ -19,8 +19,8 @@ import re
 
 import numpy as np
 
-from . import psm_model
-from .joint_model import interpolate_setpoints
+from ..robot import psm_model
+from ..robot.joint_model import interpolate_setpoints
 
 
 class LocalizeError(ValueError):

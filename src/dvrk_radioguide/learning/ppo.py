@@ -11,7 +11,7 @@ import time
 
 import torch
 
-from .config import Field
+from ..config import Field
 
 PPO_SCHEMA = {
     "gamma": Field(float, 0.99, "discount", low=0.0, high=1.0),

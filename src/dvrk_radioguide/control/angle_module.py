@@ -27,9 +27,9 @@ from collections import namedtuple
 
 import torch
 
-from .array_backend import array_ops
-from .config import Field
-from .probe_model import angle_factor, detection_geometry, expected_cps, geometric_term
+from ..array_backend import array_ops
+from ..config import Field
+from ..probe.probe_model import angle_factor, detection_geometry, expected_cps, geometric_term
 
 #: Directions of the restarts (then normalised): a tetrahedron, its mirror (together the cube's
 #: corners), then the 6 axis directions.

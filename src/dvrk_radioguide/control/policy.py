@@ -40,8 +40,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from . import psm_model
-from .config import Field
+from ..robot import psm_model
+from ..config import Field
 
 #: Bumped whenever the observation layout or the action changes (a policy file records it).
 CODE_VERSION = 2
