@@ -29,7 +29,7 @@ import torch
 from dvrk_radioguide.sim import episodes
 from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
 from dvrk_radioguide.control.modes import make_controller
-from dvrk_radioguide.control.policy_modes import policy_file
+from dvrk_radioguide.paths import package_file
 from dvrk_radioguide.control.observation import ObservationBuilder
 from dvrk_radioguide.sim.simulator import BatchedSimulator, default_kinematics
 
@@ -106,11 +106,11 @@ def controller_step_ops(episodes_n=1, sigma_mm=50.0, seed=0):
 
 
 def training_steps_per_s(envs=256, steps=40, seed=0):
-    from dvrk_radioguide.control.policy import load_policy
+    from dvrk_radioguide.control.policy_file import load_policy
     from dvrk_radioguide.learning.training_env import TrainingEnv
 
     env = TrainingEnv(envs, seed=seed)
-    policy = load_policy(policy_file("policies/hybrid_ppo.pt"))
+    policy = load_policy(package_file("policies", "hybrid_ppo.pt"))
     x, need = env.reset()
     t0 = time.perf_counter()
     transitions = 0
@@ -156,7 +156,7 @@ def run(print_fn=print, episodes_n=8, envs=256, steps=120, table=None):
     out["training_phase2_transitions_per_s"] = tps
     print_fn("training env (%d arms, sim + controller + policy): %.0f env steps/s, %.0f Phase II transitions/s"
              % (envs, sps, tps))
-    sidecar = policy_file("policies/hybrid_ppo.json")
+    sidecar = package_file("policies", "hybrid_ppo.json")
     if os.path.isfile(sidecar):
         with open(sidecar) as stream:
             meta = json.load(stream)

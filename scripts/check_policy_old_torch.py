@@ -40,7 +40,7 @@ def results(policy_path):
     sys.path.insert(0, SRC)
     import torch
 
-    from dvrk_radioguide.control.policy import load_policy
+    from dvrk_radioguide.control.policy_file import load_policy
 
     torch.set_num_threads(1)
     policy = load_policy(policy_path)

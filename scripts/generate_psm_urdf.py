@@ -7,13 +7,13 @@ Usage: generate_psm_urdf.py [--output PATH] [--check]
 import argparse
 import sys
 
-from dvrk_radioguide import config
+from dvrk_radioguide import paths
 from dvrk_radioguide.robot import kinematics
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--output", default=config.package_file(*kinematics.URDF_FILE))
+    parser.add_argument("--output", default=paths.package_file(*kinematics.URDF_FILE))
     parser.add_argument("--check", action="store_true")
     args = parser.parse_args(argv)
     text = kinematics.default_urdf_xml()

@@ -35,7 +35,7 @@ BAG_TOPICS = ("/PSM1/servo_jp", "/PSM1/move_jp", "/PSM1/measured_js", "/PSM1/ope
 
 def mode_unavailable(mode):
     """None when ``mode`` can run here, else why not."""
-    from dvrk_radioguide.config import package_file
+    from dvrk_radioguide import paths
     from dvrk_radioguide.control.modes import MODES, controller_config
 
     if mode not in MODES:
@@ -43,7 +43,7 @@ def mode_unavailable(mode):
     section = controller_config(None).get(mode, {})
     path = section.get("policy_path")
     if path:
-        path = path if os.path.isabs(path) else package_file(path)
+        path = paths.resolve(path)
         if not os.path.isfile(path):
             return "the policy file %s of mode %s is not shipped yet" % (path, mode)
     return None

@@ -10,7 +10,8 @@ import pytest
 import torch
 import yaml
 
-from dvrk_radioguide import config
+from dvrk_radioguide import config, paths
+from dvrk_radioguide.control import protocol
 from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.sim import episodes
 from dvrk_radioguide.control.controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
@@ -27,7 +28,7 @@ def setup():
 
 
 def setup_with(**success):
-    sections = config.load_config(config.package_file(*episodes.CONFIG_FILE), episodes.SCHEMAS)
+    sections = config.load_config(paths.config_file(protocol.CONFIG_NAME), protocol.SCHEMAS)
     sections = copy.deepcopy(sections)
     sections["success"].update(success)
     return episodes.EpisodeSetup(sections)
@@ -116,14 +117,14 @@ def test_noise_settings(setup):
     poisson = setup.noise_setting("poisson", activity_scale=4.0, dwell_s=0.5)
     assert poisson.noise.kind == "poisson" and poisson.noise.dwell_s == 0.5
     assert poisson.params.activity_scale == 4.0 and poisson.activity_scale == 4.0
-    with pytest.raises(episodes.EpisodeError, match="noise setting 'gauss'"):
+    with pytest.raises(protocol.ProtocolError, match="noise setting 'gauss'"):
         setup.noise_setting("gauss")
     with pytest.raises(config.ConfigError, match="dwell"):
         setup.noise_setting("poisson", dwell_s=0.0)
 
 
 def test_episode_config_is_strict(tmp_path):
-    with open(config.package_file(*episodes.CONFIG_FILE)) as stream:
+    with open(paths.config_file(protocol.CONFIG_NAME)) as stream:
         data = yaml.safe_load(stream)
     data["success"]["radius"] = 5.0
     path = tmp_path / "episodes.yaml"
@@ -279,7 +280,7 @@ def run_cli(*args):
 def test_evaluate_script_end_to_end(tmp_path):
     # The real scan controller on 8 seeded episodes, each cut at 40 Phase I steps (the episode
     # cap comes from a copy of config/episodes.yaml) so that the test stays short.
-    with open(config.package_file(*episodes.CONFIG_FILE)) as stream:
+    with open(paths.config_file(protocol.CONFIG_NAME)) as stream:
         data = yaml.safe_load(stream)
     data["success"]["max_phase1_steps"] = 40
     cfg = tmp_path / "episodes.yaml"

@@ -18,8 +18,9 @@ from dvrk_radioguide.control.angle_module import FD_STEP_RAD, AngleModule
 from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
 from dvrk_radioguide.control.modes import controller_config, make_controller
 from dvrk_radioguide.control.observation import ObservationBuilder
-from dvrk_radioguide.control.policy import load_policy, sequential_forward
-from dvrk_radioguide.control.policy_modes import policy_file
+from dvrk_radioguide.control.policy_file import load_policy
+from dvrk_radioguide.control.policy_network import sequential_forward
+from dvrk_radioguide.paths import package_file
 from dvrk_radioguide.probe.probe_model import angle_factor, detection_geometry, expected_cps_dist_angle, geometric_term
 from dvrk_radioguide.control.safety import STATUS_CLIPPED, STATUS_OK, STATUS_REFUSED, BatchedSafetyEnvelope, \
     load_safety_config
@@ -222,7 +223,7 @@ def test_linearisation_is_the_three_model_evaluations():
 
 @pytest.mark.parametrize("n", [1, 7, 256])
 def test_policy_forward_is_the_module_forward(n):
-    policy = load_policy(policy_file("policies/hybrid_ppo.pt"))
+    policy = load_policy(package_file("policies", "hybrid_ppo.pt"))
     x = torch.randn(n, policy.obs_size, generator=torch.Generator().manual_seed(n))
     with torch.no_grad():
         ref = policy.model.mean(x)

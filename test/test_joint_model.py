@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from dvrk_radioguide.robot import psm_model
-from dvrk_radioguide.config import load_yaml, package_file, validate_section
+from dvrk_radioguide.config import load_yaml, validate_section
+from dvrk_radioguide.paths import package_file
 from dvrk_radioguide.robot.joint_model import (
     DEFAULT_BANDWIDTH_HZ, DEFAULT_DT, DEFAULT_LATENCY_S, JOINT_MODEL_SCHEMA, MoveJpTrajectory, ServoJointModel,
     interpolate_setpoints,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dvrk_radioguide import config
+from dvrk_radioguide import config, paths
 from dvrk_radioguide.robot import dh_kinematics, kinematics, psm_model, urdf_kdl
 from dvrk_radioguide.robot.kinematics import IKError, PsmKinematics
 
@@ -86,14 +86,14 @@ def test_dh_unknown_instrument():
 # -- URDF ---------------------------------------------------------------------------------------
 
 def test_urdf_file_is_generator_output():
-    with open(config.package_file(*kinematics.URDF_FILE)) as stream:
+    with open(paths.package_file(*kinematics.URDF_FILE)) as stream:
         assert stream.read() == kinematics.default_urdf_xml()
 
 
 def test_urdf_joints_and_limits():
     from urdf_parser_py.urdf import URDF
 
-    robot = URDF.from_xml_file(config.package_file(*kinematics.URDF_FILE))
+    robot = URDF.from_xml_file(paths.package_file(*kinematics.URDF_FILE))
     movable = [j for j in robot.joints if j.type != "fixed"]
     assert tuple(j.name for j in movable) == psm_model.JOINT_NAMES
     assert [j.type for j in movable] == ["revolute", "revolute", "prismatic", "revolute", "revolute", "revolute"]

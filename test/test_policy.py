@@ -10,16 +10,18 @@ from dvrk_radioguide.sim import episodes
 from dvrk_radioguide.control.controller import PHASE_POLICY, PHASE_SCAN
 from dvrk_radioguide.sim.evaluation import run_episodes, score
 from dvrk_radioguide.control.modes import load_controller_config, make_controller
-from dvrk_radioguide.control.policy import (CODE_VERSION, PolicyError, load_policy, make_policy, observation_size,
-                                    save_policy)
-from dvrk_radioguide.control.policy_modes import HybridController, policy_file
+from dvrk_radioguide.control.policy_file import load_policy, save_policy
+from dvrk_radioguide.control.policy_network import PolicyError, make_policy
+from dvrk_radioguide.control.policy_observation import CODE_VERSION, observation_size
+from dvrk_radioguide.control.policy_modes import HybridController
+from dvrk_radioguide.paths import package_file
 from dvrk_radioguide.learning.rewards import REWARD_SCHEMA, Reward, RewardError
 from dvrk_radioguide.sim.simulator import default_kinematics
 from dvrk_radioguide.learning.training_env import TrainingEnv, load_policy_config
 
 torch.set_num_threads(1)
 
-SHIPPED = policy_file("policies/hybrid_ppo.pt")
+SHIPPED = package_file("policies", "hybrid_ppo.pt")
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +141,7 @@ def test_training_env_and_robot_controller_build_the_same_observation():
 
 def test_observation_does_not_depend_on_the_activity():
     """Same geometry, readings scaled with the activity: the policy sees the same vector."""
-    from dvrk_radioguide.control.policy import PolicyObservation
+    from dvrk_radioguide.control.policy_observation import PolicyObservation
     from dvrk_radioguide.control.controller import Observation
     from dvrk_radioguide.control.angle_module import AngleEstimate
 

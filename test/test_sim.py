@@ -4,7 +4,7 @@ import pytest
 import torch
 import yaml
 
-from dvrk_radioguide import config
+from dvrk_radioguide import paths
 from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.probe.counting_noise import NoiseModel
 from dvrk_radioguide.robot.joint_model import ServoJointModel, interpolate_setpoints
@@ -63,7 +63,7 @@ def test_noise_free_readings_equal_the_probe_model(kdl):
 
 
 def test_joint_model_is_the_mock_psm_one():
-    with open(config.package_file("config", "mock_psm.yaml")) as stream:
+    with open(paths.config_file("mock_psm.yaml")) as stream:
         section = yaml.safe_load(stream)["joint_model"]
     sim = make_sim(2)
     assert type(sim.joint_model) is ServoJointModel

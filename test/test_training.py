@@ -1,7 +1,7 @@
 """PPO end to end: a tiny seeded training run improves on the untrained policy; GAE by hand."""
 import torch
 
-from dvrk_radioguide.control.policy import make_policy
+from dvrk_radioguide.control.policy_network import make_policy
 from dvrk_radioguide.learning.ppo import PPOTrainer, gae
 from dvrk_radioguide.learning.training_env import TrainingEnv, load_policy_config
 

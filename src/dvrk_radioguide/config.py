@@ -11,9 +11,6 @@ import os
 
 import yaml
 
-PACKAGE_ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
-CONFIG_DIR = os.path.join(PACKAGE_ROOT, "config")
-
 
 class ConfigError(ValueError):
     """A config file or value that cannot be used; the message names the key and the fix."""
@@ -118,8 +115,3 @@ def load_config(path, schemas):
         )
     return {name: validate_section(data.get(name), schema, "%s: %s" % (os.path.basename(path), name))
             for name, schema in schemas.items()}
-
-
-def package_file(*parts):
-    """Absolute path of a file shipped in the package (config, urdf, policies...)."""
-    return os.path.join(PACKAGE_ROOT, *parts)

@@ -5,8 +5,8 @@ the CPS raw and Kalman-filtered) and returns the next joint setpoint and whether
 works on a batch of N arms: the batched simulator runs thousands, the robot node a batch of one,
 with the very same objects. Tensors are torch, float64 unless a controller says otherwise.
 
-Build one with ``dvrk_radioguide.modes.make_controller(mode, n, ...)``; the observation comes from
-``dvrk_radioguide.observation.ObservationBuilder`` on both the simulator and the robot side.
+Build one with ``dvrk_radioguide.control.modes.make_controller(mode, n, ...)``; the observation comes from
+``dvrk_radioguide.control.observation.ObservationBuilder`` on both the simulator and the robot side.
 
 One call of ``act`` is one control cycle (0.1 s at the robot node's 10 Hz): the setpoint it
 returns is streamed to the arm, and the next observation is taken when the cycle ends.
@@ -27,7 +27,11 @@ PHASE_SCAN, PHASE_POLICY, PHASE_DONE = 0, 1, 2
 PHASE_NAMES = {PHASE_SCAN: "phase I (scan)", PHASE_POLICY: "phase II (policy)", PHASE_DONE: "done"}
 
 
-class Controller(object):
+class ControllerError(ValueError):
+    """A mode, config or input the controllers cannot use."""
+
+
+class Controller:
     """Base class: ``reset`` starts episodes, ``act`` makes one decision for every arm."""
 
     #: Name used by ``--mode`` and ``~mode``.

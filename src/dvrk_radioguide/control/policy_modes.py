@@ -1,6 +1,6 @@
 """The policy modes: ``hybrid`` (Phase I scan, then the PPO policy) and ``drl`` (the policy alone).
 
-Both are ``PhaseOneController``s (``modes.py`` registers them). One control cycle is split in
+Both are ``PhaseOneController``s (``scan_mode.py``; ``modes.py`` registers them). One control cycle is split in
 two so that the PPO training environment runs exactly the code the robot node runs:
 
 - ``prepare(obs)`` -> (x, need): Phase I arms take their scanner step (the paper's rule: at
@@ -27,15 +27,17 @@ steps. ``drl`` skips Phase I: its first estimate is a guess ``init_distance_mm``
 axis (no fit, ok False), refitted from the history as it grows.
 """
 import math
-import os
 
 import torch
 
+from .. import paths
+from ..config import Field
 from .angle_module import AngleEstimate, AngleModule
-from ..config import Field, package_file
-from .controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Decision
-from .modes import ControllerError, PhaseOneController
-from .policy import PolicyError, PolicyObservation, load_policy
+from .controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, ControllerError, Decision
+from .policy_file import load_policy
+from .policy_network import PolicyError
+from .policy_observation import PolicyObservation
+from .scan_mode import PhaseOneController
 from .scanner import ACTION_CONTINUE, ACTION_FINISH, implied_distance_mm
 
 _COMMON = {
@@ -55,23 +57,6 @@ HYBRID_SCHEMA = dict(_COMMON)
 DRL_SCHEMA = dict(_COMMON)
 DRL_SCHEMA["init_distance_mm"] = Field(float, 50.0, "first guess: this far along the start probe axis (mm)",
                                        low=1.0, high=500.0)
-
-
-#: The source tree this module was loaded from (a catkin workspace may link only some of its
-#: top-level folders into its own package folder; policies/ is found here too).
-_SOURCE_ROOT = os.path.abspath(os.path.join(os.path.dirname(os.path.realpath(__file__)), "..", ".."))
-
-
-def policy_file(path):
-    """Absolute path of a policy file: as given if absolute, else under the package root (or,
-    when it is not there, under the source tree this module comes from)."""
-    if os.path.isabs(path):
-        return path
-    first = package_file(path)
-    if os.path.exists(first):
-        return first
-    second = os.path.join(_SOURCE_ROOT, path)
-    return second if os.path.exists(second) else first
 
 
 def _any(mask):
@@ -95,7 +80,7 @@ class PolicyController(PhaseOneController):
                                                section["history_capacity"], config["scanner"]["max_rounds"])
         self.section = section
         if policy is None and obs_config is None:
-            policy = load_policy(policy_file(section["policy_path"]))
+            policy = load_policy(paths.resolve(section["policy_path"]))
         self.policy = policy
         obs_config = policy.obs_config if obs_config is None else obs_config
         self.features = PolicyObservation(n, kinematics, probe_params, obs_config)

@@ -23,10 +23,11 @@ import math
 import numpy as np
 import torch
 
+from .. import paths
+from ..config import Field, load_config
 from ..robot import psm_model
-from ..config import Field, load_config, package_file
 
-CONFIG_FILE = ("config", "safety.yaml")
+CONFIG_NAME = "safety.yaml"
 
 SAFETY_SCHEMA = {
     "joint_margin_rad": Field(float, 0.02, "margin inside the revolute joint limits (rad)", low=0.0, high=0.5),
@@ -47,7 +48,7 @@ SAFETY_SCHEMA = {
 
 def load_safety_config(path=None):
     """The validated ``envelope`` section of ``config/safety.yaml`` (or of ``path``)."""
-    path = package_file(*CONFIG_FILE) if path in (None, "") else path
+    path = paths.config_file(CONFIG_NAME) if path in (None, "") else path
     return load_config(path, {"envelope": SAFETY_SCHEMA})["envelope"]
 
 #: What ``filter`` did: ``status`` in {'ok', 'clipped', 'refused'}; ``reason`` says why (or '').

@@ -18,8 +18,9 @@ import time
 import numpy as np
 import torch
 
-from ..config import package_file
-from ..control.policy import make_policy, policy_summary, save_policy
+from ..paths import package_root
+from ..control.policy_file import policy_summary, save_policy
+from ..control.policy_network import make_policy
 from .ppo import PPOTrainer
 from .rewards import REWARD_NAMES
 from .training_env import TrainingEnv, load_policy_config
@@ -30,10 +31,10 @@ LOG_FIELDS = ("update", "env_steps", "transitions", "episodes", "success_rate", 
 
 def git_commit():
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=package_file(), stdout=subprocess.PIPE,
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=package_root(), stdout=subprocess.PIPE,
                              stderr=subprocess.DEVNULL, universal_newlines=True, timeout=10)
         commit = out.stdout.strip() or None
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=package_file(),
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=package_root(),
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, universal_newlines=True,
                                timeout=10).stdout.strip()
         return commit, bool(dirty)

@@ -21,13 +21,15 @@ that pool.
 import numpy as np
 import torch
 
-from .. import config as config_mod
+from .. import paths
+from ..control.protocol import NOISE_NAMES
 from ..sim import episodes as episodes_mod
-from ..config import Field
+from ..config import Field, load_config
 from ..probe.cps_filter import BatchedCpsKalman
 from ..control.modes import controller_config
 from ..control.observation import ObservationBuilder
-from ..control.policy import NETWORK_SCHEMA, OBSERVATION_SCHEMA
+from ..control.policy_network import NETWORK_SCHEMA
+from ..control.policy_observation import OBSERVATION_SCHEMA
 from ..control.policy_modes import HybridController
 from .rewards import REWARD_SCHEMA, Reward
 from ..sim.simulator import BatchedSimulator, default_kinematics
@@ -35,11 +37,11 @@ from ..sim.simulator import BatchedSimulator, default_kinematics
 TRAINING_SCHEMA = {
     "envs": Field(int, 256, "simulated arms", low=1, high=1000000),
     "sigmas_mm": Field(list, [30.0, 50.0, 70.0], "spreads an episode draws from (mm)", low=0.0),
-    "noise": Field(str, "paper", "noise setting", choices=episodes_mod.NOISE_NAMES),
+    "noise": Field(str, "paper", "noise setting", choices=NOISE_NAMES),
     "target_pool": Field(int, 4096, "targets drawn per spread in advance", low=1, high=10000000),
 }
 
-POLICY_CONFIG = ("config", "policy.yaml")
+POLICY_CONFIG = "policy.yaml"
 
 
 def policy_schemas():
@@ -51,8 +53,8 @@ def policy_schemas():
 
 def load_policy_config(path=None):
     """config/policy.yaml (or ``path``), validated: section -> values."""
-    path = config_mod.package_file(*POLICY_CONFIG) if path is None else path
-    return config_mod.load_config(path, policy_schemas())
+    path = paths.config_file(POLICY_CONFIG) if path is None else path
+    return load_config(path, policy_schemas())
 
 
 class TrainingEnv(object):

@@ -15,19 +15,9 @@ import math
 
 import numpy as np
 
-from ..config import ConfigError, Field
 from ..array_backend import is_torch
-from .probe_model import DEFAULT_CONFIG, load_probe_config
-
-KINDS = ("none", "paper", "poisson")
-
-NOISE_SCHEMA = {
-    "kind": Field(str, "paper", "noise model: none, paper (simulated background noise) or poisson", choices=KINDS),
-    "dwell_s": Field(float, 0.1, "counting time per reading in s (poisson)", low=1e-6, high=3600.0),
-    "sigma_abs": Field(float, 0.01, "absolute Gaussian noise in cps (paper)", low=0.0),
-    "sigma_rel": Field(float, 0.02, "relative Gaussian noise, fraction of the rate (paper)", low=0.0, high=10.0),
-}
-
+from ..config import ConfigError
+from .probe_config import KINDS, default_path, load_probe_config
 
 class NoiseModelError(ValueError):
     """A noise model or an input it cannot use."""
@@ -70,7 +60,7 @@ class NoiseModel(object):
         try:
             return cls(**section)
         except NoiseModelError as exc:
-            raise ConfigError("%s: noise: %s" % (path or DEFAULT_CONFIG, exc))
+            raise ConfigError("%s: noise: %s" % (path or default_path(), exc))
 
     def variance(self, rate):
         """Variance of one cps reading at this expected rate (before the paper model's clip)."""

@@ -15,19 +15,10 @@ import math
 
 import numpy as np
 
-from ..config import ConfigError, Field
-from .counting_noise import NoiseModel
 from ..array_backend import array_ops, is_torch
-from .probe_model import DEFAULT_CONFIG, load_probe_config
-
-KALMAN_SCHEMA = {
-    "q": Field(float, 2.0, "process noise: variance of the rate's random walk, cps^2 per step", low=0.0),
-    "r_mode": Field(str, "auto", "measurement variance R: auto (from the noise model, fixed if it is none), "
-                                 "noise (from the noise model) or fixed", choices=("auto", "noise", "fixed")),
-    "r_fixed": Field(float, 1.0, "R in cps^2 when it is fixed", low=1e-12),
-    "rate_floor": Field(float, 1.0, "R uses max(estimate, rate_floor) cps", low=1e-6),
-}
-
+from ..config import ConfigError
+from .counting_noise import NoiseModel
+from .probe_config import default_path, load_probe_config
 
 class CpsFilterError(ValueError):
     """A filter set-up or a reading the filter cannot use."""
@@ -71,7 +62,7 @@ def _variance_from_config(section, noise, path):
         return MeasurementVariance(fixed=section["r_fixed"])
     if noise.kind == "none":
         raise ConfigError("%s: kalman.r_mode is 'noise' but the noise model is 'none'; use auto or fixed"
-                          % (path or DEFAULT_CONFIG))
+                          % (path or default_path()))
     return MeasurementVariance(noise=noise, rate_floor=section["rate_floor"])
 
 

@@ -24,15 +24,12 @@ Edge cases, all continuous limits of the equations:
 """
 import dataclasses
 import math
-import os
 
 import numpy as np
 
-from ..array_backend import array_ops, is_torch  # noqa: F401 (is_torch: re-exported)
-from ..config import ConfigError, load_config, package_file
-
-#: config/probe.yaml: the probe model, the counting noise and the CPS Kalman filter.
-DEFAULT_CONFIG = package_file("config", "probe.yaml")
+from ..array_backend import array_ops
+from ..config import ConfigError
+from .probe_config import default_path, load_probe_config
 
 HALF_PI = math.pi / 2.0
 
@@ -100,7 +97,7 @@ class ProbeParams(object):
         try:
             return cls(**section)
         except ProbeModelError as exc:
-            raise ConfigError("%s: probe_model: %s" % (path or DEFAULT_CONFIG, exc))
+            raise ConfigError("%s: probe_model: %s" % (path or default_path(), exc))
 
 
 def _check_param(name, value, positive):
@@ -113,36 +110,6 @@ def _check_param(name, value, positive):
         raise ProbeModelError("ProbeParams.%s must be > 0, got %r" % (name, value))
     if not positive and value < 0.0:
         raise ProbeModelError("ProbeParams.%s must be >= 0, got %r" % (name, value))
-
-
-def _schema():
-    from ..config import Field
-
-    return {
-        "l_mm": Field(float, 26.5, "detector interaction length l in mm (paper's fit)", low=0.01, high=1000.0),
-        "c1": Field(float, 173.78, "scale C1 of the geometric term in cps (paper's fit)", low=1e-9),
-        "c2": Field(float, 0.29, "background C2 in cps (paper's fit)", low=0.0),
-        "r_mm": Field(float, 5.0, "effective detector radius r in mm (our choice)", low=0.01, high=100.0),
-        "activity_scale": Field(float, 1.0, "multiplies the source term (activity relative to the calibration source)", low=0.0),
-        "background_scale": Field(float, 1.0, "multiplies the background term", low=0.0),
-    }
-
-
-PROBE_MODEL_SCHEMA = _schema()
-
-
-def probe_config_schemas():
-    """Every section config/probe.yaml may hold, name -> schema."""
-    from .counting_noise import NOISE_SCHEMA
-    from .cps_filter import KALMAN_SCHEMA
-
-    return {"probe_model": PROBE_MODEL_SCHEMA, "noise": NOISE_SCHEMA, "kalman": KALMAN_SCHEMA}
-
-
-def load_probe_config(path=None):
-    """Load and validate config/probe.yaml (or ``path``); returns section name -> values."""
-    path = DEFAULT_CONFIG if path is None else os.fspath(path)
-    return load_config(path, probe_config_schemas())
 
 
 # --------------------------------------------------------------------------------------------

@@ -10,12 +10,12 @@ import math
 import numpy as np
 import PyKDL
 
-from .. import config
+from .. import config, paths
 from . import psm_model, urdf_kdl
 from .dh_kinematics import check_q
 
 URDF_FILE = ("urdf", "psm_prograsp_probe.urdf")
-CONFIG_FILE = ("config", "kinematics.yaml")
+CONFIG_NAME = "kinematics.yaml"
 BASE_LINK, JAW_TIP_LINK = "PSM_base", "jaw_tip"
 
 #: Default probe-tip frame in the jaw-tip frame: 20 mm ahead along the jaw z axis, aligned.
@@ -184,7 +184,7 @@ class PsmKinematics(object):
 
     def __init__(self, urdf_path=None, probe_xyz=DEFAULT_PROBE_XYZ, probe_rpy=DEFAULT_PROBE_RPY):
         if urdf_path is None:
-            urdf_path = config.package_file(*URDF_FILE)
+            urdf_path = paths.package_file(*URDF_FILE)
         chain, names, lower, upper = urdf_kdl.chain_from_urdf(urdf_path, BASE_LINK, JAW_TIP_LINK)
         if tuple(names) != psm_model.JOINT_NAMES:
             raise urdf_kdl.UrdfChainError("URDF %s: chain %s -> %s has joints %s, expected %s"
@@ -207,7 +207,7 @@ class PsmKinematics(object):
     def from_config(cls, path=None):
         """Build from ``config/kinematics.yaml`` (or ``path``), section ``probe``."""
         if path is None:
-            path = config.package_file(*CONFIG_FILE)
+            path = paths.config_file(CONFIG_NAME)
         probe = config.load_config(path, {"probe": PROBE_SCHEMA})["probe"]
         return cls(probe_xyz=probe["xyz"], probe_rpy=probe["rpy"])
 

@@ -10,7 +10,7 @@ import os
 import subprocess
 import sys
 
-DEFAULT_RECORD_DIR = os.path.join(os.path.expanduser("~"), ".ros", "dvrk_radioguide", "runs")
+from .. import paths
 
 
 def _arg_value(args, name):
@@ -35,7 +35,7 @@ def main(argv=None, print_fn=print):
         args.append("auto_confirm:=true")
     base = _arg_value(args, "record_dir")
     if base is None:
-        base = DEFAULT_RECORD_DIR
+        base = paths.record_base()
         args.append("record_dir:=" + base)
     base = os.path.abspath(os.path.expanduser(base))
     before = run_folders(base)

@@ -42,7 +42,8 @@ from std_msgs.msg import ColorRGBA, Float64, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from .. import config as cfg_mod
-from ..sim import episodes as episodes_mod
+from .. import paths
+from ..control import protocol
 from ..robot import psm_model
 from ..control.controller import PHASE_DONE, PHASE_NAMES, PHASE_POLICY, PHASE_SCAN
 from ..probe.counting_noise import NoiseModel
@@ -60,7 +61,6 @@ from .arm_client import ArmClient, CommandRefused, CommandsDisabled, StaleData
 from .crtk import OperatingState
 from dvrk_radioguide.msg import ProbeReading
 
-DEFAULT_RECORD_DIR = os.path.join("~", ".ros", "dvrk_radioguide", "runs")
 
 EXIT_LOCALIZED, EXIT_NOT_LOCALIZED, EXIT_BAD_PARAMS, EXIT_OPERATOR, EXIT_ROBOT = 0, 1, 2, 3, 4
 
@@ -129,7 +129,7 @@ def _default_mode():
     if "hybrid" in MODES:
         try:
             path = controller_config(None)["hybrid"]["policy_path"]
-            path = path if os.path.isabs(path) else cfg_mod.package_file(path)
+            path = paths.resolve(path)
         except (KeyError, ValueError):
             path = None
         if path and os.path.isfile(path):
@@ -170,7 +170,7 @@ class LocalizeNode(object):
         self.ticks = ticks_per_decision(self.rate, self.servo_rate)
         self.auto_confirm, self.dry_run = p["auto_confirm"], p["dry_run"]
         self.register_target, self.register_param = p["register_target"], p["register_param"]
-        self.record_base = os.path.expanduser(p["record_dir"] or DEFAULT_RECORD_DIR)
+        self.record_base = paths.record_base(p["record_dir"])
         self.connect_timeout, self.move_timeout = p["connect_timeout"], p["move_timeout"]
         self.use_sim_time = bool(rospy.get_param("/use_sim_time", False))
         self.reading_timeout = p["reading_timeout"]
@@ -183,8 +183,8 @@ class LocalizeNode(object):
         self.stream_min_spacing = p["stream_min_spacing"]
 
         # Start pose and step caps (config/episodes.yaml, as the evaluation).
-        ep_path = p["episodes_config"] or cfg_mod.package_file(*episodes_mod.CONFIG_FILE)
-        setup = episodes_mod.EpisodeSetup.from_config(ep_path)
+        ep_path = p["episodes_config"] or paths.config_file(protocol.CONFIG_NAME)
+        setup = protocol.RunProtocol.from_config(ep_path)
         self.start_q = np.asarray(setup.start_q if p["start_joints"] is None else p["start_joints"],
                                   dtype=float).reshape(-1)
         if self.start_q.shape != (6,) or not psm_model.within_limits(self.start_q):
@@ -198,7 +198,7 @@ class LocalizeNode(object):
         # The controller's belief about the probe: the evaluation's noise settings by name.
         noise_name = p["noise"] or NoiseModel.from_config().kind
         act, bg = p["activity_scale"], p["background_scale"]
-        if noise_name in episodes_mod.NOISE_NAMES:
+        if noise_name in protocol.NOISE_NAMES:
             setting = setup.noise_setting(noise_name, act, bg, None)
             self.params_probe, self.noise = setting.params, setting.noise
         else:
@@ -210,7 +210,7 @@ class LocalizeNode(object):
                     background_scale=float(bg if bg is not None else self.params_probe.background_scale))
 
         # Controller config (+ the policy file of a policy mode).
-        self.config_path = os.path.abspath(p["config"] or cfg_mod.package_file("config", "controller.yaml"))
+        self.config_path = os.path.abspath(p["config"] or paths.config_file("controller.yaml"))
         _existing(self.config_path, "the controller config (~config)", "give an existing file in ~config or "
                   "leave it empty for config/controller.yaml")
         config = controller_config(self.config_path)
@@ -220,7 +220,7 @@ class LocalizeNode(object):
             if p["policy"]:
                 config[self.mode] = dict(section, policy_path=os.path.abspath(p["policy"]))
             path = config[self.mode]["policy_path"]
-            self.policy_path = path if os.path.isabs(path) else cfg_mod.package_file(path)
+            self.policy_path = paths.resolve(path)
             _existing(self.policy_path, "the policy file of mode %s" % self.mode,
                       "give the policy in ~policy, train one (scripts/train_policy.py, docs/policy.md), or run "
                       "_mode:=scan")
@@ -230,7 +230,7 @@ class LocalizeNode(object):
         self.config = config
 
         # The safety envelope: the same config for the controller's envelope and the node's last gate.
-        self.safety_path = p["safety_config"] or cfg_mod.package_file("config", "safety.yaml")
+        self.safety_path = p["safety_config"] or paths.config_file("safety.yaml")
         _existing(self.safety_path, "the safety config (~safety_config)", "give an existing file or leave it "
                   "empty for config/safety.yaml")
         safety_section = load_safety_config(self.safety_path)
@@ -239,11 +239,11 @@ class LocalizeNode(object):
         from ..robot import kinematics as kin_mod
         from ..robot.batched_kinematics import BatchedPsmKinematics
 
-        kin_path = p["kinematics_config"] or cfg_mod.package_file(*kin_mod.CONFIG_FILE)
+        kin_path = p["kinematics_config"] or paths.config_file(kin_mod.CONFIG_NAME)
         _existing(kin_path, "the kinematics config (~kinematics_config)", "give an existing file or leave it "
                   "empty for config/kinematics.yaml")
         probe = cfg_mod.load_config(kin_path, {"probe": kin_mod.PROBE_SCHEMA})["probe"]
-        self.urdf_path = p["urdf"] or cfg_mod.package_file(*kin_mod.URDF_FILE)
+        self.urdf_path = p["urdf"] or paths.package_file(*kin_mod.URDF_FILE)
         _existing(self.urdf_path, "the PSM URDF (~urdf)", "regenerate the shipped one with `rosrun dvrk_radioguide "
                   "generate_psm_urdf.py`, or give your URDF's path in ~urdf")
         try:

@@ -39,6 +39,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Empty, String
 
 from .. import config as cfg
+from .. import paths
 from ..robot import psm_model
 from ..robot.joint_model import JOINT_MODEL_SCHEMA, ServoJointModel
 from ..robot.kinematics import IKError, PsmKinematics, rotation_log
@@ -109,7 +110,7 @@ class MockPsmNode(object):
             raise ValueError("~aux_rate must be within 1..~rate Hz, got %r" % aux_rate)
         self.aux_every = max(int(round(self.rate / aux_rate)), 1)
         self._tick_count = 0
-        config_path = rospy.get_param("~config", cfg.package_file("config", "mock_psm.yaml"))
+        config_path = rospy.get_param("~config", paths.config_file("mock_psm.yaml"))
         section = cfg.load_config(config_path, {"joint_model": JOINT_MODEL_SCHEMA})["joint_model"]
         section = dict(section, dt=1.0 / self.rate)  # one model tick per published sample
         names = str(rospy.get_param("~joint_names", "2.2"))

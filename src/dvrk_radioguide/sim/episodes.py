@@ -1,8 +1,8 @@
-"""The episode set-up, in one place: start pose, targets, noise settings, success rule, seeds.
+"""The evaluation's episodes: the run protocol (``control.protocol``) plus targets and seeds.
 
 Read from ``config/episodes.yaml`` (strict; reasons in ``docs/episodes.md``):
 
-- every episode starts at ``start.joints``;
+- every episode starts at ``start.joints`` (the protocol);
 - its source sits at the nominal target (``target``: distance, angle off the probe axis and
   azimuth about it, in the start pose's probe frame) plus an isotropic normal offset of
   standard deviation sigma, redrawn while it is closer than ``min_start_distance_mm`` to the
@@ -10,74 +10,24 @@ Read from ``config/episodes.yaml`` (strict; reasons in ``docs/episodes.md``):
   probe looks into) or unreachable (``reachable``);
 - episode ``i`` of a (seed, sigma) draws from its own seeded stream, so its target does not
   depend on how many episodes are drawn or on the mode evaluated;
-- ``noise_setting(name)`` gives the probe parameters and noise model of ``paper`` or ``poisson``;
-- ``success`` holds the paper's rule (radius, steps after Phase I) and our Phase I cap.
+- ``noise_setting(name)`` (the protocol) gives the probe parameters and noise model of ``paper``
+  or ``poisson``; ``success`` holds the paper's rule (radius, steps after Phase I) and our Phase I cap.
 """
-import collections
 import math
 
 import numpy as np
 import torch
 
-from .. import config
+from ..control.protocol import ProtocolError, RunProtocol
 from ..robot import psm_model
-from ..probe.counting_noise import NoiseModel
-from ..probe.probe_model import ProbeParams
+from .simulator import default_kinematics
 
-CONFIG_FILE = ("config", "episodes.yaml")
-NOISE_NAMES = ("paper", "poisson")
 #: Iterations of the reachability IK. On 1500 points drawn at sigma = 70 mm, 20, 30, 50 and 100
 #: iterations accept the same points; 30 leaves a margin (an unreachable point costs all of them).
 IK_ITERS = 30
 
-_NOISE_SECTION = {
-    "activity_scale": config.Field(float, 1.0, "source activity relative to the paper's calibration source", low=0.0),
-    "background_scale": config.Field(float, 1.0, "background relative to the paper's C2", low=0.0),
-    "dwell_s": config.Field(float, 0.1, "counting time per reading in s", low=1e-6, high=3600.0),
-}
 
-SCHEMAS = {
-    "start": {
-        "joints": config.Field(list, [0.0, 0.0, 0.08, 0.0, 0.0, 0.0], "start joint configuration", length=6),
-    },
-    "target": {
-        "distance_mm": config.Field(float, 45.0, "nominal target: distance from the start tip (mm)",
-                                    low=0.0, high=500.0),
-        "angle_deg": config.Field(float, 30.0, "nominal target: angle off the start probe axis (deg)",
-                                  low=0.0, high=180.0),
-        "azimuth_deg": config.Field(float, 90.0, "nominal target: azimuth about the axis from the probe x axis (deg)",
-                                    low=-360.0, high=360.0),
-    },
-    "spread": {
-        "sigmas_mm": config.Field(list, [30.0, 50.0, 70.0], "standard deviations of the target offsets (mm)", low=0.0),
-        "min_start_distance_mm": config.Field(float, 5.0, "redraw targets closer than this to the start tip (mm)",
-                                              low=0.0),
-        "min_depth_mm": config.Field(float, 5.0, "redraw targets less than this far in front of the start "
-                                                 "tip's detector face, along the start axis (mm)", low=-1000.0),
-        "margin_rad": config.Field(float, 0.05, "joint-limit margin of the revolute joints (rad)", low=0.0, high=0.5),
-        "margin_m": config.Field(float, 0.005, "joint-limit margin of the insertion (m)", low=0.0, high=0.05),
-        "max_draws": config.Field(int, 200, "draws per target before giving up", low=1, high=100000),
-    },
-    "success": {
-        "radius_mm": config.Field(float, 5.0, "success: probe tip within this distance of the source (mm)", low=0.0),
-        "max_phase2_steps": config.Field(int, 150, "success only within this many steps after Phase I", low=1),
-        "max_phase1_steps": config.Field(int, 1000, "cap on Phase I steps (the whole scan-mode episode)", low=1),
-    },
-    "noise_paper": _NOISE_SECTION,
-    "noise_poisson": _NOISE_SECTION,
-    "evaluation": {
-        "runs": config.Field(int, 3200, "episodes per mode and spread", low=1),
-        "seed": config.Field(int, 0, "seed of the targets and of the noise", low=0),
-        "batch_size": config.Field(int, 64, "environments stepped together", low=1),
-        "dtype": config.Field(str, "float64", "dtype of the evaluation", choices=("float64", "float32")),
-    },
-}
-
-#: The probe parameters and noise model of a named noise setting, and what to state with results.
-NoiseSetting = collections.namedtuple("NoiseSetting", "name params noise activity_scale background_scale dwell_s")
-
-
-class EpisodeError(ValueError):
+class EpisodeError(ProtocolError):
     """An episode set-up or a request that cannot be met (e.g. targets that stay unreachable)."""
 
 
@@ -99,17 +49,12 @@ def _rotation_between(a, b):
     return rot, valid
 
 
-class EpisodeSetup(object):
-    """The validated contents of ``config/episodes.yaml`` and what follows from them."""
+class EpisodeSetup(RunProtocol):
+    """The run protocol plus what the simulation draws from config/episodes.yaml: the targets."""
 
     def __init__(self, sections=None, kinematics=None):
-        if sections is None:
-            sections = {name: config.validate_section(None, schema, name) for name, schema in SCHEMAS.items()}
-        self.sections = sections
-        self.start_q = np.asarray(sections["start"]["joints"], dtype=float)
-        if not psm_model.within_limits(self.start_q):
-            raise EpisodeError("start.joints %s lies outside the joint limits" % self.start_q.tolist())
-        spread = sections["spread"]
+        super().__init__(sections)
+        spread = self.sections["spread"]
         self.sigmas_mm = tuple(spread["sigmas_mm"])
         self.min_start_distance_m = spread["min_start_distance_mm"] / 1000.0
         self.min_depth_m = spread["min_depth_mm"] / 1000.0
@@ -119,26 +64,15 @@ class EpisodeSetup(object):
         if np.any((self.start_q < psm_model.JOINT_LOWER + self.joint_margin)
                   | (self.start_q > psm_model.JOINT_UPPER - self.joint_margin)):
             raise EpisodeError("start.joints %s is within the joint-limit margins" % self.start_q.tolist())
-        success = sections["success"]
-        self.radius_mm = success["radius_mm"]
-        self.max_phase1_steps = success["max_phase1_steps"]
-        self.max_phase2_steps = success["max_phase2_steps"]
-        self.evaluation = dict(sections["evaluation"])
+        self.evaluation = dict(self.sections["evaluation"])
         self._kinematics = kinematics
         self._start = None
-
-    @classmethod
-    def from_config(cls, path=None, kinematics=None):
-        path = config.package_file(*CONFIG_FILE) if path is None else path
-        return cls(config.load_config(path, SCHEMAS), kinematics=kinematics)
 
     # -- geometry -------------------------------------------------------------------------
     @property
     def kinematics(self):
         """float64 CPU ``BatchedPsmKinematics`` used for the set-up (built on first use)."""
         if self._kinematics is None:
-            from .simulator import default_kinematics
-
             self._kinematics = default_kinematics(torch.float64, "cpu")
         return self._kinematics
 
@@ -256,27 +190,6 @@ class EpisodeSetup(object):
             return torch.as_tensor(targets, dtype=dtype, device=device)
 
         return sampler
-
-    # -- noise ----------------------------------------------------------------------------
-    def noise_setting(self, name, activity_scale=None, background_scale=None, dwell_s=None,
-                      sigma_abs=None, sigma_rel=None):
-        """The named noise setting (``paper`` or ``poisson``), with optional overrides
-        (``sigma_abs``/``sigma_rel``: the paper-like Gaussian's size, default config/probe.yaml)."""
-        if name not in NOISE_NAMES:
-            raise EpisodeError("noise setting %r is not one of %s" % (name, list(NOISE_NAMES)))
-        section = dict(self.sections["noise_" + name])
-        for key, value in (("activity_scale", activity_scale), ("background_scale", background_scale),
-                           ("dwell_s", dwell_s)):
-            if value is not None:
-                section[key] = _NOISE_SECTION[key].check("--%s" % key.replace("_", "-"), value)
-        base = NoiseModel.from_config()
-        noise = NoiseModel(name, dwell_s=section["dwell_s"],
-                           sigma_abs=base.sigma_abs if sigma_abs is None else sigma_abs,
-                           sigma_rel=base.sigma_rel if sigma_rel is None else sigma_rel)
-        params = ProbeParams.from_config().replace(activity_scale=section["activity_scale"],
-                                                   background_scale=section["background_scale"])
-        return NoiseSetting(name, params, noise, section["activity_scale"], section["background_scale"],
-                            section["dwell_s"])
 
 
 def seed_for(seed, sigma_mm, stream):

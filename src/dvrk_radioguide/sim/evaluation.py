@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from . import episodes as episodes_mod
+from ..control.protocol import NOISE_NAMES
 from ..control.controller import PHASE_POLICY, PHASE_SCAN
 from ..probe.cps_filter import BatchedCpsKalman
 from ..control.observation import ObservationBuilder
@@ -414,7 +415,7 @@ def build_parser(setup=None):
                         help="target spreads (standard deviation, mm); default %s" % sigmas)
     parser.add_argument("--runs", type=_positive_int, default=ev["runs"], help="episodes per mode and spread")
     parser.add_argument("--seed", type=_seed, default=ev["seed"], help="seed of targets and noise")
-    parser.add_argument("--noise", choices=episodes_mod.NOISE_NAMES, default="paper",
+    parser.add_argument("--noise", choices=NOISE_NAMES, default="paper",
                         help="paper: the paper-like low noise; poisson: counting statistics")
     parser.add_argument("--activity-scale", type=_number(0.0, False, "--activity-scale"), default=None,
                         help="source activity relative to the paper's calibration source")

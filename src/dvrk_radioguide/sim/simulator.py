@@ -27,7 +27,7 @@ import math
 import numpy as np
 import torch
 
-from .. import config
+from .. import config, paths
 from ..robot import psm_model
 from ..robot.batched_kinematics import BatchedPsmKinematics
 from ..probe.counting_noise import NoiseModel
@@ -37,7 +37,7 @@ from ..probe.probe_model import ProbeParams, detection_geometry, expected_cps_di
 #: The robot node's control period (10 Hz); one simulator step.
 CONTROL_PERIOD_S = 0.1
 
-MOCK_PSM_CONFIG = ("config", "mock_psm.yaml")
+MOCK_PSM_CONFIG = "mock_psm.yaml"
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -72,7 +72,7 @@ def resolve_device(device):
 
 def load_joint_model(path=None):
     """The ``ServoJointModel`` of ``config/mock_psm.yaml`` (section ``joint_model``), as the mock uses."""
-    path = config.package_file(*MOCK_PSM_CONFIG) if path is None else path
+    path = paths.config_file(MOCK_PSM_CONFIG) if path is None else path
     data = config.load_yaml(path)
     section = config.validate_section(data.get("joint_model"), JOINT_MODEL_SCHEMA,
                                       "%s: joint_model" % path)

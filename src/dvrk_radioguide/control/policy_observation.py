@@ -1,4 +1,4 @@
-"""The Phase II policy: its observation vector, the actor-critic network and its file format.
+"""The Phase II policy's observation vector, built on the robot side.
 
 Observation (``PolicyObservation``, one row per arm, float32): everything is built from what
 the robot observes (``Observation``) and the angle module's estimate (``AngleEstimate``); no
@@ -24,24 +24,13 @@ depend on the source's absolute activity. Blocks, in order (sizes for k = histor
 Action: joint increments ``max_step * tanh(u)`` (per joint, ``action_max``), u from the Gaussian
 policy (the mean at evaluation and on the robot), added to the measured joints and clamped to
 the joint limits.
-
-File (``save_policy``/``load_policy``): ``torch.save`` of {"state_dict": tensors, "meta": the
-metadata as a JSON string} with the zipfile format, so torch 1.13 and 2.x read it; loaded with
-``weights_only=True`` where the torch version has it (torch 1.13's weights-only unpickler reads
-no floats, hence the string; files with a metadata dict, written before, load on torch >= 2.0).
-``scripts/check_policy_old_torch.py`` compares the actions under another torch.
 """
-import json
 import math
-import os
 
-import numpy as np
 import torch
-from torch import nn
-from torch.nn import functional as F
 
-from ..robot import psm_model
 from ..config import Field
+from ..robot import psm_model
 
 #: Bumped whenever the observation layout or the action changes (a policy file records it).
 CODE_VERSION = 2
@@ -59,16 +48,7 @@ OBSERVATION_SCHEMA = {
     "damping": Field(float, 1e-3, "damping of the least-squares joint step", low=0.0, high=1.0),
 }
 
-NETWORK_SCHEMA = {
-    "hidden": Field(list, [64, 64], "hidden layer sizes of actor and critic (tanh)", low=1, high=4096),
-    "log_std_init": Field(float, -0.5, "initial log standard deviation of the Gaussian policy", low=-10.0, high=2.0),
-}
-
 SIGNAL_FLOOR = 1e-4  # signal fractions below this read as this (log10 -> -4)
-
-
-class PolicyError(ValueError):
-    """A policy file or observation that cannot be used; the message names the file and the fix."""
 
 
 def observation_size(history_steps):
@@ -208,172 +188,3 @@ class PolicyObservation(object):
         q = torch.as_tensor(q, dtype=self.dtype, device=self.device)
         step = self.action_max * torch.tanh(torch.as_tensor(u, dtype=self.dtype, device=self.device))
         return torch.max(torch.min(q + step, self.q_high), self.q_low)
-
-
-def _mlp(sizes, out, out_gain):
-    layers, prev = [], sizes[0]
-    for h in sizes[1:]:
-        lin = nn.Linear(prev, h)
-        nn.init.orthogonal_(lin.weight, math.sqrt(2.0))
-        nn.init.zeros_(lin.bias)
-        layers += [lin, nn.Tanh()]
-        prev = h
-    last = nn.Linear(prev, out)
-    nn.init.orthogonal_(last.weight, out_gain)
-    nn.init.zeros_(last.bias)
-    layers.append(last)
-    return nn.Sequential(*layers)
-
-
-class ActorCritic(nn.Module):
-    """Gaussian policy over pre-squash actions u (state-independent log std) and a value head."""
-
-    def __init__(self, obs_size, act_size=6, hidden=(64, 64), log_std_init=-0.5):
-        super(ActorCritic, self).__init__()
-        hidden = [int(h) for h in hidden]
-        self.obs_size, self.act_size = int(obs_size), int(act_size)
-        self.actor = _mlp([self.obs_size] + hidden, self.act_size, 0.01)
-        self.critic = _mlp([self.obs_size] + hidden, 1, 1.0)
-        self.log_std = nn.Parameter(torch.full((self.act_size,), float(log_std_init)))
-
-    def mean(self, x):
-        return self.actor(x)
-
-    def value(self, x):
-        return self.critic(x).squeeze(-1)
-
-    def distribution(self, x):
-        mu = self.actor(x)
-        return torch.distributions.Normal(mu, self.log_std.exp().expand_as(mu))
-
-
-class Policy(object):
-    """A loaded (or freshly made) policy: the network plus the metadata it was trained with."""
-
-    def __init__(self, model, meta):
-        self.model = model
-        self.meta = dict(meta)
-        self.obs_config = dict(meta["observation"])
-        self.obs_size = int(meta["obs_size"])
-
-    @torch.no_grad()
-    def act(self, x):
-        """Deterministic pre-squash action (the Gaussian's mean) for observations x (N, size)."""
-        if x.dim() != 2 or x.shape[1] != self.obs_size:
-            raise PolicyError("policy %s expects observations of size %d, got shape %s"
-                              % (self.meta.get("path", "<memory>"), self.obs_size, tuple(x.shape)))
-        return sequential_forward(self.model.actor, x)
-
-
-def sequential_forward(seq, x):
-    """``seq(x)`` for an ``nn.Sequential``, calling ``F.linear`` and ``torch.tanh`` for its Linear
-    and Tanh layers: the very functions those modules' ``forward`` calls (the same result, to the
-    bit), without the module-call machinery, which is most of the time of our small MLP at a
-    batch of one. Other layers (and modules with hooks) are called as modules."""
-    for layer in seq:
-        kind = type(layer)
-        if kind is nn.Linear and not layer._forward_hooks and not layer._forward_pre_hooks:
-            x = F.linear(x, layer.weight, layer.bias)
-        elif kind is nn.Tanh and not layer._forward_hooks and not layer._forward_pre_hooks:
-            x = torch.tanh(x)
-        else:
-            x = layer(x)
-    return x
-
-
-def make_policy(obs_config, network_config=None, seed=0):
-    """A new, untrained ``Policy`` for this observation config (seeded initialisation)."""
-    network_config = dict(NETWORK_SCHEMA_DEFAULTS, **(network_config or {}))
-    size = observation_size(obs_config["history_steps"])
-    gen_state = torch.random.get_rng_state()
-    torch.manual_seed(int(seed))
-    model = ActorCritic(size, 6, network_config["hidden"], network_config["log_std_init"])
-    torch.random.set_rng_state(gen_state)
-    meta = {"obs_size": size, "act_size": 6, "observation": _jsonable(obs_config),
-            "network": _jsonable(network_config), "code_version": CODE_VERSION}
-    return Policy(model, meta)
-
-
-NETWORK_SCHEMA_DEFAULTS = {k: f.default for k, f in NETWORK_SCHEMA.items()}
-
-
-def _jsonable(d):
-    return json.loads(json.dumps(d))
-
-
-def save_policy(policy, path, extra_meta=None):
-    """Write ``policy`` to ``path`` (tensors + JSON-like metadata, zipfile format)."""
-    meta = dict(policy.meta)
-    meta.pop("path", None)
-    if extra_meta:
-        meta.update(_jsonable(extra_meta))
-    state = {k: v.detach().cpu().clone() for k, v in policy.model.state_dict().items()}
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        os.makedirs(d)
-    # The metadata as one JSON string: torch 1.13's weights-only unpickler reads no floats (its
-    # BINFLOAT opcode came in torch 2.0), and a string it reads (load_policy takes both forms).
-    torch.save({"state_dict": state, "meta": json.dumps(_jsonable(meta), sort_keys=True)}, path,
-               _use_new_zipfile_serialization=True)
-
-
-def _torch_load(path):
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except TypeError:  # torch older than 1.13: no weights_only
-        return torch.load(path, map_location="cpu")
-
-
-def load_policy(path, expect_obs_size=None):
-    """Read a policy file; ``PolicyError`` naming the file for a missing, corrupt or mismatched one."""
-    path = os.fspath(path)
-    fix = "retrain it with scripts/train_policy.py (docs/policy.md) or point the policy_path setting at a valid file"
-    if not os.path.isfile(path):
-        raise PolicyError("policy file %s does not exist; %s" % (path, fix))
-    try:
-        data = _torch_load(path)
-    except Exception as exc:  # a corrupt zip, a pickle weights_only refuses, ...
-        raise PolicyError("policy file %s cannot be read (%s: %s); %s" % (path, type(exc).__name__, exc, fix))
-    if not isinstance(data, dict) or "state_dict" not in data or "meta" not in data:
-        raise PolicyError("policy file %s does not hold a policy (state_dict + meta); %s" % (path, fix))
-    meta = data["meta"]
-    if isinstance(meta, str):  # files written since the metadata became a JSON string
-        try:
-            meta = json.loads(meta)
-        except ValueError as exc:
-            raise PolicyError("policy file %s: its metadata is not valid JSON (%s); %s" % (path, exc, fix))
-    try:
-        obs_cfg = meta["observation"]
-        size = int(meta["obs_size"])
-        version = int(meta.get("code_version", -1))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise PolicyError("policy file %s has incomplete metadata (%s); %s" % (path, exc, fix))
-    if version != CODE_VERSION:
-        raise PolicyError("policy file %s was made for observation layout version %d, this code has %d; %s"
-                          % (path, version, CODE_VERSION, fix))
-    if size != observation_size(obs_cfg["history_steps"]):
-        raise PolicyError("policy file %s: obs_size %d does not match its history_steps %r; %s"
-                          % (path, size, obs_cfg["history_steps"], fix))
-    if expect_obs_size is not None and size != int(expect_obs_size):
-        raise PolicyError("policy file %s expects observations of size %d, the controller builds %d; %s"
-                          % (path, size, int(expect_obs_size), fix))
-    net = dict(NETWORK_SCHEMA_DEFAULTS, **meta.get("network", {}))
-    model = ActorCritic(size, int(meta.get("act_size", 6)), net["hidden"], net["log_std_init"])
-    try:
-        model.load_state_dict(data["state_dict"])
-    except (RuntimeError, KeyError, TypeError) as exc:
-        raise PolicyError("policy file %s: its weights do not fit the network its metadata describes (%s); %s"
-                          % (path, str(exc).splitlines()[0], fix))
-    for name, value in model.state_dict().items():
-        if not bool(torch.isfinite(value).all()):
-            raise PolicyError("policy file %s: weights %s are not finite; %s" % (path, name, fix))
-    model.eval()
-    meta = dict(meta)
-    meta["path"] = path
-    return Policy(model, meta)
-
-
-def policy_summary(policy):
-    """Parameters and metadata, for logs."""
-    n = sum(int(np.prod(p.shape)) for p in policy.model.parameters())
-    return "%d parameters, obs %d, hidden %s" % (n, policy.obs_size, policy.meta.get("network", {}).get("hidden"))
