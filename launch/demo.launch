@@ -5,7 +5,8 @@
      Arguments: target (x y z, m, PSM1 base frame), mode (hybrid|scan|drl; empty: the node's
      default), auto_confirm (answer every prompt yes: only on the mock), rate (decisions, Hz),
      rviz (open config/radioguide.rviz), record_dir, noise, sim_time + speed (simulated time,
-     `speed` x real time), max_steps (0: the evaluation's caps), probe_rate (simulated probe
+     `speed` x real time), lockstep (with sim_time: time advances when every node has done its
+     step, at most max_speed x real time, 0: as fast as they go), max_steps (0: the evaluation's caps), probe_rate (simulated probe
      readings per second, default: rate), dry_run (compute and publish, never command the arm). -->
 <launch>
   <!-- Loopback only (docs/security.md): ROS 1 has no authentication, so the simulated bench is
@@ -24,6 +25,8 @@
   <arg name="noise" default="paper"/>
   <arg name="sim_time" default="false"/>
   <arg name="speed" default="1.0"/>
+  <arg name="lockstep" default="false"/>
+  <arg name="max_speed" default="0"/>
   <arg name="max_steps" default="0"/>
   <arg name="retract_mm" default="20.0"/>
   <arg name="probe_rate" default="$(arg rate)"/>
@@ -34,6 +37,8 @@
     <arg name="noise" value="$(arg noise)"/>
     <arg name="sim_time" value="$(arg sim_time)"/>
     <arg name="speed" value="$(arg speed)"/>
+    <arg name="lockstep" value="$(arg lockstep)"/>
+    <arg name="max_speed" value="$(arg max_speed)"/>
     <arg name="probe_rate" value="$(arg probe_rate)"/>
   </include>
   <node pkg="dvrk_radioguide" type="hybrid_localize.py" name="hybrid_localize" output="screen" required="true">

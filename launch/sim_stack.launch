@@ -1,8 +1,12 @@
 <!-- The simulated robot bench without the localisation node: the mock PSM, the simulated gamma
      probe and, with sim_time:=true, a /clock running `speed` times faster than real time
-     (every node then uses simulated time). Included by demo.launch; used alone by
-     scripts/ros_evaluate.py and the rostests, which start the node once per episode.
-     roslaunch dvrk_radioguide sim_stack.launch target:="0.02 0.01 -0.225" sim_time:=true speed:=3 -->
+     (every node then uses simulated time). With lockstep:=true as well, the clock advances only
+     when every participant (mock, probe, node, test nodes) has done its step, as fast as they go
+     (results independent of the machine's load: src/dvrk_radioguide/ros/lockstep.py).
+     Included by demo.launch; used alone by scripts/ros_evaluate.py and the rostests, which start
+     the node once per episode.
+     roslaunch dvrk_radioguide sim_stack.launch target:="0.02 0.01 -0.225" sim_time:=true speed:=3
+     roslaunch dvrk_radioguide sim_stack.launch sim_time:=true lockstep:=true -->
 <launch>
   <!-- Loopback only (docs/security.md): ROS 1 has no authentication, so the simulated bench is
        reachable from this machine alone. ROS_HOSTNAME wins over ROS_IP, so both are set; the
@@ -16,10 +20,25 @@
   <arg name="seed" default="0"/>
   <arg name="sim_time" default="false"/>
   <arg name="speed" default="1.0"/>
+  <arg name="lockstep" default="false"/>
+  <!-- lockstep only: at most this many times real time (0: as fast as the nodes go), and the
+       wall seconds after which a participant that holds the clock is dropped -->
+  <arg name="max_speed" default="0"/>
+  <arg name="participant_timeout" default="60"/>
+  <!-- lockstep only: time stands still until these participants have joined (a test adds its own
+       node), so the bench starts at the same simulated time however fast each process comes up -->
+  <arg name="expect" default="/mock_psm /gamma_probe_sim"/>
   <arg name="probe_rate" default="10.0"/>
   <param name="/use_sim_time" value="$(arg sim_time)"/>
+  <!-- Set before any node starts, so that each one knows it must join the lockstep (which it
+       does only on simulated time). -->
+  <param name="/lockstep/enabled" value="$(arg lockstep)"/>
   <node if="$(arg sim_time)" pkg="dvrk_radioguide" type="sim_clock.py" name="sim_clock" output="log">
     <param name="speed" value="$(arg speed)"/>
+    <param name="lockstep" value="$(arg lockstep)"/>
+    <param name="max_speed" value="$(arg max_speed)"/>
+    <param name="participant_timeout" value="$(arg participant_timeout)"/>
+    <param name="expect" value="$(arg expect)"/>
   </node>
   <node pkg="dvrk_radioguide" type="mock_psm.py" name="mock_psm" output="log">
     <param name="arm" value="$(arg arm)"/>

@@ -1,10 +1,13 @@
 #!/usr/bin/env python3
 """rostest node (fault_injection.test): the localisation node's reaction to injected faults.
 
-One mock PSM and one simulated probe run for the whole test; each scenario starts a fresh
-``hybrid_localize.py`` (auto_confirm, wall clock), waits until the node's ``~status`` shows the
-phase named, injects one fault on ``/mock_psm/fault/inject`` or ``/gamma_probe_sim/fault/inject``
-and checks:
+One mock PSM and one simulated probe run for the whole test, on the lockstep simulated clock
+(``lockstep.py``: time advances when every node, this one included, has done its step), so the
+reactions measured do not depend on the machine's load. Each scenario starts a fresh
+``hybrid_localize.py`` (auto_confirm, the wall-clock age limits ``~max_js_age`` 0.2 s and
+``~reading_timeout`` 1 s given explicitly), waits until the node's ``~status`` shows the phase
+named, injects one fault on ``/mock_psm/fault/inject`` or ``/gamma_probe_sim/fault/inject`` in the
+same turn, and checks:
 
 - the node exits with the expected code, and its summary.json names the abort (``abort_kind``
   and ``abort_reason``);
@@ -16,7 +19,8 @@ and checks:
 
 Between scenarios the mock is restored (``resume``; after a FAULT: disable, enable, home).
 Measured reaction times are printed as a table and written to
-``<record_dir>/fault_injection_figures.json``.
+``<record_dir>/fault_injection_figures.json``. The lockstep clock must have dropped no
+participant.
 """
 import json
 import os
@@ -30,11 +34,13 @@ import rostest
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
+from dvrk_radioguide.ros import lockstep
 from dvrk_radioguide.ros.arm_client import ArmClient
 from dvrk_radioguide.ros.crtk import StringStamped
+from dvrk_radioguide.ros.stack_episodes import hold_until_joined, wait_node
 from dvrk_radioguide.run.run_record import read_summary
 
-from rostest_helpers import Recorder, wait_until
+from rostest_helpers import Recorder, lockstep_report, wait_until
 
 PKG = "dvrk_radioguide"
 PERIOD = 0.1  # the node's control period (~rate 10 Hz)
@@ -47,6 +53,7 @@ PHASE_I, PHASE_II = "phase I (scan)", "phase II (policy)"
 # must stop the commands within 3 control periods; a FAULT within 3 periods of its arrival; a
 # probe that stops within 2 (the decision in flight finishes its stream, then nothing moves).
 MAX_AGE = 0.2
+READING_TIMEOUT = 1.0
 STALE_BOUND = MAX_AGE + 3 * PERIOD
 SCENARIOS = [
     ("p1_stop_publishing", "scan", ("running", PHASE_I, 5), ("mock", "stop_publishing"), 4,
@@ -84,6 +91,7 @@ class TestFaultInjection(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         rospy.init_node("rostest_fault_injection")
+        lockstep.join()
         cls.record_base = rospy.get_param("/record_dir")
         if not os.path.isdir(cls.record_base):
             os.makedirs(cls.record_base)
@@ -98,6 +106,11 @@ class TestFaultInjection(unittest.TestCase):
         assert not cls.arm.wait_for_connections(timeout=30.0), "the mock PSM does not answer"
         for pub in cls.inject.values():
             assert wait_until(lambda: pub.get_num_connections() > 0, 20.0), "no fault injection subscriber"
+
+    def test_99_no_participant_dropped(self):
+        report = lockstep_report()
+        self.assertIsNotNone(report, "no report of the lockstep clock")
+        self.assertEqual(report["dropped"], [], "the lockstep clock dropped a participant")
 
     @classmethod
     def tearDownClass(cls):
@@ -129,10 +142,14 @@ class TestFaultInjection(unittest.TestCase):
     def start_node(self, name, mode, extra):
         record_dir = os.path.join(self.record_base, name)
         args = ["rosrun", PKG, "hybrid_localize.py", "__name:=hl_%s" % name, "_mode:=%s" % mode,
-                "_auto_confirm:=true", "_record_dir:=%s" % record_dir, "_retract_mm:=0"] + extra
+                "_auto_confirm:=true", "_record_dir:=%s" % record_dir, "_retract_mm:=0",
+                "_max_js_age:=%g" % MAX_AGE, "_reading_timeout:=%g" % READING_TIMEOUT] + extra
         log = open(os.path.join(self.record_base, name + ".log"), "w")
+        status = Recorder("/hl_%s/status" % name, String)
         proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
-        return proc, Recorder("/hl_%s/status" % name, String)
+        self.assertTrue(hold_until_joined(proc, "/hl_%s" % name, 120.0), "%s: the node never joined the lockstep "
+                                                                      "(see %s.log)" % (name, name))
+        return proc, status
 
     def run_scenario(self, name, mode, where, fault, code, kinds, bound):
         self.restore_arm()
@@ -153,9 +170,7 @@ class TestFaultInjection(unittest.TestCase):
             self.inject[node_name].publish(String(kind))
             self.assertTrue(self.onset[node_name].wait_count(1, 10.0, start=onsets_before), "no fault onset")
             t_onset = json.loads(self.onset[node_name].messages(onsets_before)[0].data)["t"]
-            deadline = time.time() + 120.0
-            while proc.poll() is None and time.time() < deadline:
-                time.sleep(0.05)
+            wait_node(proc, "/hl_%s" % name, 120.0)
             self.assertIsNotNone(proc.poll(), "%s: the node did not exit within 120 s of the fault" % name)
         finally:
             if proc.poll() is None:

@@ -1,9 +1,17 @@
-"""Shared pieces of the rostest nodes (test/rostest_*.py): recording topics and waiting on them."""
+"""Shared pieces of the rostest nodes (test/rostest_*.py): recording topics and waiting on them.
+
+The waits poll through ``lockstep.wait``: on the wall clock that is a sleep, on a lockstep bench
+(``dvrk_radioguide/ros/lockstep.py``) the test node's next turn, so a test node that has joined the
+lockstep sees what it waits for in the turn it arrives.
+"""
+import json
 import threading
 import time
 
 import rospy
+from std_msgs.msg import String
 
+from dvrk_radioguide.ros import lockstep
 from dvrk_radioguide.ros.arm_client import pose_to_matrix
 
 
@@ -41,7 +49,7 @@ class Recorder(object):
                     return msg
             if time.time() > deadline or rospy.is_shutdown():
                 return None
-            time.sleep(0.01)
+            lockstep.wait(None, 0.01)
 
     def wait_count(self, n, timeout, start=0):
         """True once at least ``n`` messages arrived from index ``start`` on."""
@@ -49,7 +57,7 @@ class Recorder(object):
         while len(self) - start < n:
             if time.time() > deadline or rospy.is_shutdown():
                 return False
-            time.sleep(0.01)
+            lockstep.wait(None, 0.01)
         return True
 
 
@@ -59,7 +67,7 @@ def wait_until(predicate, timeout, step=0.01):
     while not predicate():
         if time.time() > deadline or rospy.is_shutdown():
             return False
-        time.sleep(step)
+        lockstep.wait(None, step)
     return True
 
 
@@ -81,3 +89,15 @@ def pose_matrix_of(msg):
 def state_tuples(messages):
     """(state, is_homed, is_busy) of crtk OperatingState messages."""
     return [(m.state, m.is_homed, m.is_busy) for m in messages]
+
+
+def lockstep_report(timeout=10.0):
+    """The lockstep clock's latched report (``{"names", "dropped", "written_off"}``), or None when
+    the bench has no lockstep clock."""
+    if not lockstep.enabled():
+        return None
+    try:
+        msg = rospy.wait_for_message(lockstep.PARTICIPANTS_TOPIC, String, timeout=timeout)
+    except rospy.ROSException:
+        return None
+    return json.loads(msg.data)

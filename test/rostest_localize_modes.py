@@ -1,15 +1,30 @@
 #!/usr/bin/env python3
 """rostest node (localize_modes.test): every mode localises five targets through the ROS stack.
 
-Targets: EpisodeSetup.draw_targets(50 mm, seed 0), episodes 0, 2, 3, 4 and 5 - the first five
-of the evaluation's 50 mm case that the batched scan evaluation localises (episode 1 is a
-source 180 mm away that no mode reaches). For each mode (hybrid and drl only once their policy
-file is shipped; skipped with the reason otherwise) the node runs once per target on simulated
-time (/clock at 1x); scored as the batched evaluation scores (``run_record.score_record``
-against the ground-truth topic): scan and hybrid reach every source (the tip within 5 mm at
-some step) and declare at least two of five, drl reaches at least one, and no declaration
-is false. The first record of each mode is checked for completeness: summary.json
-keys, the rosbag read back with the rosbag API (the topics the run used), steps.csv, report.png.
+Targets: EpisodeSetup.draw_targets(50 mm, seed 0), episodes 0, 2, 3, 4 and 5 (episode 1 is a
+source 200 mm from the start, at the edge of what any mode reaches). The stack runs on the
+lockstep clock (``lockstep.py``: simulated time advances when every node has done its step), so
+an episode's result depends on its target and noise seed only, not on the machine's load; the
+probe's noise of episode i is seeded with i. For each mode the node runs once per target and is
+scored as the batched evaluation scores (``run_record.score_record`` against the ground-truth
+topic). The batched evaluation of the same mode is run here too (64 episodes, seed 0, the same
+targets and noise model) and gives what the ROS runs must do, since both run the same controller
+on the same joint and probe models and differ only in the noise draws:
+
+- no run aborts, and no declaration ("localized") is false: the stop rule declares only with the
+  tip within 5 mm (no false self-stop in the batched evaluations);
+- scan and hybrid reach (the tip within 5 mm at some step) every chosen target that the batched
+  evaluation reaches: with the paper noise (2 % of the rate) whether a target is reached does not
+  hang on the draws;
+- the number of self-stops, and drl's number of reached targets (drl is the paper's weak
+  baseline, whose outcome does hang on the draws), must not be below what the batched rate makes
+  likely: at least the largest m with P(Binomial(n, rate) < m) <= 1 %, with the batched
+  evaluation's rate over its 64 episodes and n the targets it applies to (drl: those the batched
+  run reaches).
+
+The first record of each mode is checked for completeness (summary.json keys, the rosbag read
+back with the rosbag API, steps.csv, report.png), and the lockstep clock must have dropped no
+participant. A missing policy file of hybrid or drl fails its test.
 """
 import os
 import sys
@@ -23,14 +38,44 @@ from visualization_msgs.msg import MarkerArray
 
 from dvrk_radioguide.run import run_record
 from dvrk_radioguide.sim import episodes
+from dvrk_radioguide.ros import lockstep
 from dvrk_radioguide.ros.stack_episodes import StackEpisodes
+
+from rostest_helpers import lockstep_report
 
 PKG = "dvrk_radioguide"
 EPISODES = (0, 2, 3, 4, 5)
 SIGMA_MM, SEED = 50.0, 0
+BATCHED_RUNS = 64
+#: A count below what the batched rate makes this unlikely fails the test.
+UNLIKELY = 0.01
 BAG_TOPICS = ("/PSM1/servo_jp", "/PSM1/move_jp", "/PSM1/measured_js", "/PSM1/operating_state",
               "/gamma_probe/reading", "/hybrid_localize/status", "/hybrid_localize/cps_raw",
               "/hybrid_localize/cps_filtered", "/hybrid_localize/estimated_source")
+
+
+def binomial_floor(n, rate, unlikely=UNLIKELY):
+    """The largest m with P(Binomial(n, rate) < m) <= unlikely (0 when even m = 1 is likelier)."""
+    from math import comb
+
+    below = 0.0
+    for m in range(n + 1):
+        if below + comb(n, m) * rate ** m * (1 - rate) ** (n - m) > unlikely:
+            return m
+        below += comb(n, m) * rate ** m * (1 - rate) ** (n - m)
+    return n
+
+
+def batched(mode, setup):
+    """The batched evaluation of ``mode``: (per-episode success, per-episode declared, success rate,
+    self-stop rate) over BATCHED_RUNS episodes of the same targets and noise model."""
+    import torch
+
+    from dvrk_radioguide.sim.evaluation import evaluate
+
+    torch.set_num_threads(1)  # this test shares the machine with the whole ROS stack
+    _, res = evaluate(mode, SIGMA_MM, BATCHED_RUNS, SEED, "paper", setup=setup)
+    return res.success, res.declared, float(np.mean(res.success)), float(np.mean(res.declared))
 
 
 def mode_unavailable(mode):
@@ -53,6 +98,7 @@ class TestLocalizeModes(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         rospy.init_node("rostest_localize_modes")
+        lockstep.join()
         cls.setup = episodes.EpisodeSetup.from_config()
         all_targets = cls.setup.draw_targets(SIGMA_MM, max(EPISODES) + 1, SEED)
         cls.targets = all_targets[list(EPISODES)]
@@ -88,47 +134,54 @@ class TestLocalizeModes(unittest.TestCase):
 
     def run_mode(self, mode):
         why = mode_unavailable(mode)
-        if why:
-            rospy.logwarn("localize_modes: %s SKIPPED: %s" % (mode, why))
-            self.skipTest(why)
+        self.assertIsNone(why, "%s cannot run: %s" % (mode, why))
+        self.assertTrue(lockstep.active(), "the bench has no lockstep clock (localize_modes.test)")
+        success_b, declared_b, success_rate, declared_rate = batched(mode, self.setup)
         runner = StackEpisodes(mode, os.path.join(self.base, mode), start_tip=self.setup.start_pose()[:3, 3],
-                               node_params={"noise": "paper"}, timeout_s=600)
+                               node_params={"noise": "paper"}, timeout_s=600, seed=SEED)
         scores = []
         for i, target in zip(EPISODES, self.targets):
             s = runner.run(target, index=i)
-            rospy.loginfo("%s episode %d: %s, %d steps, closest %.2f mm, final tip %.2f mm from the source, %.0f s wall",
-                          mode, i, s["outcome"], s["steps"], s["min_distance_mm"], s["final_distance_mm"], s["wall_s"])
+            rospy.loginfo("%s episode %d: %s, %d steps, closest %.2f mm, final tip %.2f mm from the source, %.0f s wall"
+                          % (mode, i, s["outcome"], s["steps"], s["min_distance_mm"], s["final_distance_mm"], s["wall_s"]))
             scores.append(s)
             if i == EPISODES[0]:
                 self.check_record(s["record"])
         outcomes = [s["outcome"] for s in scores]
+        reached = [bool(s["success"]) for s in scores]
+        declared = [bool(s["declared"]) for s in scores]
+        reached_b = [bool(success_b[i]) for i in EPISODES]
+        closest = [round(s["min_distance_mm"], 1) for s in scores]
+        print("\n%s through ROS: reached %s, declared %s, closest %s mm, steps %s; batched on the same targets: "
+              "reached %s, declared %s; batched rates over %d: success %.3f, self-stop %.3f"
+              % (mode, reached, declared, closest, [s["steps"] for s in scores], reached_b,
+                 [bool(declared_b[i]) for i in EPISODES], BATCHED_RUNS, success_rate, declared_rate))
         self.assertNotIn("aborted", outcomes, "%s outcomes %s" % (mode, outcomes))
-        # The batched evaluation's two scores, from the records and the ground truth:
-        # a declaration ("localized") is never false - the tip is within 5 mm of the source.
         finals = [s["final_distance_mm"] for s in scores if s["declared"]]
         self.assertTrue(np.all(np.asarray(finals) <= 5.0), "%s declared at %s mm" % (mode, finals))
-        declared = sum(s["declared"] for s in scores)
-        closest = [round(s["min_distance_mm"], 1) for s in scores]
         if mode == "drl":
-            # drl is the paper's weak baseline (0.635 success and 0.483 self-stops at 50 mm in
-            # the batched evaluation). In 12 runs of this test it declared 0-3 of these five
-            # (1.8 on average: "at least one declared" failed one run in twelve) and reached
-            # 1-4 of them, episode 3 every time: it must finish every run cleanly and reach at
-            # least one source.
-            self.assertGreaterEqual(sum(s["success"] for s in scores), 1, "drl closest approach %s mm" % closest)
+            n = sum(reached_b)
+            need = binomial_floor(n, success_rate)
+            got = sum(r for r, rb in zip(reached, reached_b) if rb)
+            self.assertGreaterEqual(got, need, "drl reached %d of the %d targets the batched run reaches (at least %d "
+                                               "at its success rate %.3f); closest %s mm"
+                                    % (got, n, need, success_rate, closest))
         else:
-            # The paper's success (the tip within 5 mm of the source at some step) on every
-            # target. The self-stop is rarer (0.86-0.88 of runs at 50 mm in the batched
-            # evaluation): a run may end at the step limit next to the source, with the probe
-            # turned away from it or the estimate not yet sure. In 12 runs of this test hybrid
-            # declared 56 of 60 (3-5 per run), scan all of the last 55: two of five must be.
-            self.assertTrue(all(s["success"] for s in scores), "%s closest approach %s mm" % (mode, closest))
-            self.assertGreaterEqual(declared, 2, "%s outcomes %s" % (mode, outcomes))
+            missed = [i for i, r, rb in zip(EPISODES, reached, reached_b) if rb and not r]
+            self.assertEqual(missed, [], "%s did not reach episodes %s, which the batched evaluation reaches; "
+                                         "closest %s mm" % (mode, missed, closest))
+        need = binomial_floor(len(EPISODES), declared_rate)
+        self.assertGreaterEqual(sum(declared), need, "%s declared %d of %d (at least %d at the batched self-stop rate "
+                                                     "%.3f); outcomes %s" % (mode, sum(declared), len(EPISODES),
+                                                                              need, declared_rate, outcomes))
         namespaces = set(self.namespaces)
         wanted = {"probe_axis", "detection_cone", "tip_path", "estimated_source"}
         if mode != "drl":
             wanted.add("phase1_heat_map")
         self.assertTrue(wanted <= namespaces, "markers seen: %s" % sorted(namespaces))
+        report = lockstep_report()
+        self.assertIsNotNone(report, "no report of the lockstep clock")
+        self.assertEqual(report["dropped"], [], "the lockstep clock dropped a participant")
 
     def test_scan(self):
         self.run_mode("scan")

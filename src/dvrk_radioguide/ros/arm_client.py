@@ -38,6 +38,7 @@ from std_msgs.msg import Empty
 
 from ..robot import psm_model
 from ..run.localize_tools import JointStateValidator, arm_topic, check_arm_name
+from . import lockstep
 from .crtk import OperatingState, StringStamped
 
 
@@ -243,7 +244,7 @@ class ArmClient(object):
 
     def _on_state(self, msg):
         with self._lock:
-            self._states.append((self._state_count, msg.state, msg.is_homed, msg.is_busy, time.time()))
+            self._states.append((self._state_count, msg.state, msg.is_homed, msg.is_busy, lockstep.now()))
             self._state_count += 1
             del self._states[:-1000]
             self._lock.notify_all()
@@ -289,7 +290,7 @@ class ArmClient(object):
 
         with self._lock:
             while missing() and time.time() < deadline and not rospy.is_shutdown():
-                self._lock.wait(0.05)
+                lockstep.wait(self._lock, 0.05)
             result = missing()
         if not result:
             # The arm answers, but our command topics may not be connected yet: a servo_jp or
@@ -339,7 +340,7 @@ class ArmClient(object):
                 remaining = deadline - time.time()
                 if remaining <= 0 or rospy.is_shutdown() or (fail is not None and fail()):
                     return False
-                self._lock.wait(min(remaining, 0.05))
+                lockstep.wait(self._lock, min(remaining, 0.05))
             return True
 
     def _failed_since(self, generation, states=("FAULT",)):
@@ -376,7 +377,7 @@ class ArmClient(object):
             if not after or not any(s[3] for s in after):
                 return False
             last = self._states[-1]
-            return last[1] == "ENABLED" and last[2] and not last[3] and time.time() - last[4] >= settle
+            return last[1] == "ENABLED" and last[2] and not last[3] and lockstep.now() - last[4] >= settle
 
         failed = self._failed_since(generation, ("FAULT", "DISABLED", "PAUSED"))
         while time.time() < deadline and not rospy.is_shutdown():

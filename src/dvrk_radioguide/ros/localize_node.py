@@ -57,6 +57,7 @@ from ..control.observation import ObservationBuilder
 from ..run.operator_console import OperatorAbort, Prompter, format_arm_state, format_step_line, format_summary
 from ..probe.probe_model import ProbeParams
 from ..run.run_record import StepLog, file_sha256, make_summary, new_record_dir, period_stats, write_summary
+from . import lockstep
 from .arm_client import ArmClient, CommandRefused, CommandsDisabled, StaleData
 from .crtk import OperatingState
 from dvrk_radioguide.msg import ProbeReading
@@ -314,7 +315,7 @@ class LocalizeNode(object):
         self.pub_dry = rospy.Publisher("~dry_run/servo_jp", JointState, queue_size=20) if self.dry_run else None
         self.prompter = Prompter(
             auto_confirm=self.auto_confirm, print_fn=self.say, is_shutdown=rospy.is_shutdown,
-            remote=self._take_remote, sleep=time.sleep,
+            remote=self._take_remote, sleep=lambda s: lockstep.wait(None, s),
             waiting_note="no console on stdin (roslaunch gives none): publish 'yes' or 'no' on %s, run "
                          "the node with rosrun in a terminal, or stop with Ctrl+C" % rospy.resolve_name("~confirm"))
         self.status = {"mode": self.mode, "state": "starting", "phase": None, "step": 0, "of": 0,
@@ -422,13 +423,11 @@ class LocalizeNode(object):
             raise RunAborted("operator answered no: %s" % question, EXIT_OPERATOR, "operator")
 
     def _sleep_until(self, t):
-        """Sleep until ROS time ``t`` (s); wall or simulated clock."""
-        remaining = t - rospy.get_rostime().to_sec()
-        if remaining > 0:
-            try:
-                rospy.sleep(remaining)
-            except rospy.ROSInterruptException:
-                raise RunAborted("shutdown (Ctrl+C) while streaming", EXIT_OPERATOR, "operator")
+        """Sleep until ROS time ``t`` (s); wall or simulated clock (or lockstep: ``lockstep.py``)."""
+        try:
+            lockstep.sleep_until(t)
+        except rospy.ROSInterruptException:
+            raise RunAborted("shutdown (Ctrl+C) while streaming", EXIT_OPERATOR, "operator")
 
     def measured_q(self):
         try:
@@ -476,10 +475,10 @@ class LocalizeNode(object):
                                      % (self.reading_topic, self.reading_timeout, what,
                                         " (%d non-finite readings ignored)" % self._readings_rejected
                                         if self._readings_rejected else ""), EXIT_ROBOT, "stale_cps")
-                self._lock.wait(0.005)
-            if time.time() >= next_check:
+                lockstep.wait(self._lock, 0.005)
+            if lockstep.now() >= next_check:
                 self._watchdog("the wait for a probe reading (%s)" % what)
-                next_check = time.time() + 0.01
+                next_check = lockstep.now() + 0.01
 
     def _send_setpoint(self, q):
         """One servo_jp setpoint through the last gate (ArmClient's envelope guard), or in a dry
@@ -1038,6 +1037,7 @@ def _startup_failed(message):
 
 def main():
     rospy.init_node("hybrid_localize")
+    lockstep.join()  # before any topic; does nothing unless the bench runs a lockstep clock
     try:
         clock_step = float(rospy.get_param("/sim_clock/step", 0.005))
         params = read_params(rospy.get_param("~", {}), bool(rospy.get_param("/use_sim_time", False)), clock_step)

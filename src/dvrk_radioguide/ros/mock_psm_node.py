@@ -46,6 +46,7 @@ from ..robot.kinematics import IKError, PsmKinematics, rotation_log
 from ..robot.mock_psm import GOAL_REACHED, MockPsm
 from ..robot.operating_state import ERROR, OPERATING_STATE, STATUS, WARNING
 from ..robot.urdf_kdl import pose_matrix
+from . import lockstep
 from .arm_client import pose_to_matrix
 from .crtk import OperatingState, StringStamped
 
@@ -342,8 +343,8 @@ class MockPsmNode(object):
         noisy = self.noise_std > 0 and np.all(np.isfinite(measured))
         local_measured = self.kinematics.fk_jaw(measured) if noisy else local_true
         cartesian = [("measured_cp", local_measured)]
-        if aux:
-            cartesian.append(("setpoint_cp", self.kinematics.fk_jaw(sp)))
+        if aux and (self.pub["setpoint_cp"].get_num_connections() or self.pub["local/setpoint_cp"].get_num_connections()):
+            cartesian.append(("setpoint_cp", self.kinematics.fk_jaw(sp)))  # an FK only for someone listening
         for topic, local in cartesian:
             if topic == "measured_cp" and "stop_measured_cp" in self.injected:
                 continue
@@ -386,6 +387,9 @@ class MockPsmNode(object):
 
     def spin(self):
         rate = rospy.Rate(self.rate)
+        # In lockstep the loop wakes on a grid of absolute simulated time (every 1/rate), so its
+        # phase to the probe's and the node's loops is the same however the bench started.
+        period_ns = int(round(1e9 / self.rate))
         rospy.loginfo("mock_psm: %s ready at %g Hz (state DISABLED, like a dVRK console at start)%s",
                       self.arm, self.rate, " (catching up missed ticks)" if self.catch_up else "")
         model_time = None
@@ -418,13 +422,17 @@ class MockPsmNode(object):
                 if self.mock.publishing and not stopped and ticks > 0:  # woke early: nothing new
                     self._publish_state(now)
             try:
-                rate.sleep()
+                if lockstep.active():
+                    lockstep.sleep_until_ns(lockstep.grid_after(rospy.get_rostime().to_nsec(), period_ns))
+                else:
+                    rate.sleep()
             except rospy.ROSInterruptException:
                 break
 
 
 def main():
     rospy.init_node("mock_psm")
+    lockstep.join(lockstep.PHYSICS)  # before any topic: in lockstep its steps come first in a tick
     try:
         node = MockPsmNode()
     except (ValueError, cfg.ConfigError) as exc:

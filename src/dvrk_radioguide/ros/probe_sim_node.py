@@ -26,6 +26,7 @@ from ..probe.counting_noise import NoiseModel
 from ..robot.kinematics import PsmKinematics
 from ..probe.probe_model import ProbeParams
 from ..probe.simulated_probe import SimulatedProbe
+from . import lockstep
 from .arm_client import pose_to_matrix
 from dvrk_radioguide.msg import ProbeReading
 
@@ -61,7 +62,8 @@ class ProbeSimNode(object):
         params = params.replace(activity_scale=float(rospy.get_param("~activity_scale", params.activity_scale)),
                                 background_scale=float(rospy.get_param("~background_scale", params.background_scale)))
         kin = PsmKinematics.from_config(rospy.get_param("~kinematics_config", None))
-        self.probe = SimulatedProbe(kin.probe_transform, params, noise, seed=int(rospy.get_param("~seed", 0)))
+        self.seed = int(rospy.get_param("~seed", 0))
+        self.probe = SimulatedProbe(kin.probe_transform, params, noise, seed=self.seed)
         self.target = parse_target(rospy.get_param("~target"))
         self.max_pose_age = float(rospy.get_param("~max_pose_age", 0.5))
         self.stop_at = float(rospy.get_param("~stop_at", -1.0))
@@ -101,21 +103,30 @@ class ProbeSimNode(object):
     def _poll_target(self):
         try:
             target = parse_target(rospy.get_param("~target"))
-        except (KeyError, ValueError) as exc:
+            seed = int(rospy.get_param("~seed", self.seed))
+        except (KeyError, ValueError, TypeError) as exc:
             rospy.logwarn_throttle(5.0, "gamma_probe_sim: keeping the target: %s" % exc)
             return
-        if not np.allclose(target, self.target):
-            self.target = target
+        if not np.allclose(target, self.target) or seed != self.seed:
+            # The noise restarts from ~seed with each new source (or seed), so that an episode's
+            # noise does not depend on how long the bench ran before it.
+            self.target, self.seed = target, seed
+            self.probe.rng = np.random.default_rng(seed)
             self._publish_truth()
-            rospy.loginfo("gamma_probe_sim: target moved to %s m", target.tolist())
+            rospy.loginfo("gamma_probe_sim: target moved to %s m (noise seed %d)", target.tolist(), seed)
 
     def spin(self):
         start = rospy.get_rostime()
         rate = rospy.Rate(self.rate)
+        period_ns = int(round(1e9 / self.rate))
+        poll_every = max(int(self.rate / 2), 1)
         cycle = 0
         while not rospy.is_shutdown():
             cycle += 1
-            if cycle % max(int(self.rate / 2), 1) == 0:
+            # In lockstep the readings are on a grid of absolute simulated time (see spin's
+            # sleep), and so are the polls of ~target, whenever the bench started.
+            index = rospy.get_rostime().to_nsec() // period_ns if lockstep.active() else cycle
+            if index % poll_every == 0:
                 self._poll_target()
             now = rospy.get_rostime()
             stopped = (self.stop_at >= 0 and (now - start).to_sec() >= self.stop_at) or self.stopped_by_inject
@@ -134,13 +145,17 @@ class ProbeSimNode(object):
                 self.pub_reading.publish(msg)
                 self.pub_cps.publish(Float64(cps))
             try:
-                rate.sleep()
+                if lockstep.active():
+                    lockstep.sleep_until_ns(lockstep.grid_after(rospy.get_rostime().to_nsec(), period_ns))
+                else:
+                    rate.sleep()
             except rospy.ROSInterruptException:
                 break
 
 
 def main():
     rospy.init_node("gamma_probe_sim")
+    lockstep.join(lockstep.SENSORS)  # before any topic: in lockstep it reads the pose of this tick
     try:
         node = ProbeSimNode()
     except (ValueError, KeyError) as exc:
