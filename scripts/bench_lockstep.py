@@ -1,11 +1,11 @@
 #!/usr/bin/env python3
-"""Speed of the lockstep bench: simulated seconds per wall second, and turns per wall second.
+"""Speed of the lockstep bench: simulated seconds per wall second.
 
 Starts ``sim_stack.launch sim_time:=true lockstep:=true`` on a master of its own (``--port``),
 measures the idle bench (mock PSM and simulated probe only) for ``--idle-s`` wall seconds, then
 runs ``hybrid_localize.py`` in ``--mode`` for ``--steps`` decisions and prints, for the
-localisation itself, simulated and wall seconds per decision (from the record's steps.csv), and
-the clock's turns per wall second (counted on ``/lockstep/go``). Prints only: no threshold.
+localisation itself, simulated and wall seconds per decision (from the record's steps.csv).
+Prints only: no threshold.
 """
 import argparse
 import glob
@@ -35,7 +35,6 @@ def main(argv=None):
                              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
     try:
         import rospy
-        from std_msgs.msg import String
 
         deadline = time.time() + 60
         while True:
@@ -50,31 +49,19 @@ def main(argv=None):
                 raise RuntimeError("no master")
             time.sleep(0.5)
         rospy.init_node("bench_lockstep", disable_signals=True)
-        turns = [0]
-        phases = []
-
-        def on_go(msg):
-            turns[0] += 1
-            phases.append(msg.data)
-
-        rospy.Subscriber("/lockstep/go", String, on_go, queue_size=100)
         while rospy.get_rostime().to_sec() == 0 or len(_participants()) < 2:
             time.sleep(0.2)
-        t0, w0, n0 = rospy.get_rostime().to_sec(), time.time(), turns[0]
+        t0, w0 = rospy.get_rostime().to_sec(), time.time()
         time.sleep(args.idle_s)
-        t1, w1, n1 = rospy.get_rostime().to_sec(), time.time(), turns[0]
-        print("idle bench (mock PSM + probe): %.1f simulated s in %.1f wall s: %.2f x real time, %.0f turns per "
-              "wall s" % (t1 - t0, w1 - w0, (t1 - t0) / (w1 - w0), (n1 - n0) / (w1 - w0)))
-        w0, n0 = time.time(), turns[0]
+        t1, w1 = rospy.get_rostime().to_sec(), time.time()
+        print("idle bench (mock PSM + probe, the arm disabled): %.1f simulated s in %.1f wall s: %.2f x real time"
+              % (t1 - t0, w1 - w0, (t1 - t0) / (w1 - w0)))
+        w0 = time.time()
         code = subprocess.call(["rosrun", "dvrk_radioguide", "hybrid_localize.py", "_mode:=%s" % args.mode,
                                 "_auto_confirm:=true", "_record_dir:=%s" % out, "_retract_mm:=0",
                                 "_max_steps:=%d" % args.steps, "_print_every:=1000"],
                                stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
-        w1, n1 = time.time(), turns[0]
-        import json, collections
-        seen = [json.loads(d) for d in phases[n0:n1]]
-        print("turns by phase during the node run:", dict(collections.Counter(d["p"] for d in seen)),
-              "ticks", len(set(d["k"] for d in seen)))
+        w1 = time.time()
         steps_csv = glob.glob(os.path.join(out, "*", "steps.csv"))
         if not steps_csv:
             raise RuntimeError("the node (exit %d) left no steps.csv in %s" % (code, out))
@@ -84,9 +71,9 @@ def main(argv=None):
         sim = np.diff(s["t_decision"])
         wall = np.diff(s["wall_decision"])
         print("localisation (%s, %d decisions): %.1f ms simulated and %.1f ms wall per decision (median %.1f): "
-              "%.2f x real time; node run %.1f wall s in all (start-up included), %.0f turns per wall s"
+              "%.2f x real time; the node's run %.1f wall s in all (its start-up included)"
               % (args.mode, len(s["step"]), 1e3 * sim.mean(), 1e3 * wall.mean(), 1e3 * np.median(wall),
-                 sim.sum() / wall.sum(), w1 - w0, (n1 - n0) / (w1 - w0)))
+                 sim.sum() / wall.sum(), w1 - w0))
     finally:
         stack.send_signal(signal.SIGINT)
         try:

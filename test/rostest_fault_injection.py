@@ -91,7 +91,7 @@ class TestFaultInjection(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         rospy.init_node("rostest_fault_injection")
-        lockstep.join()
+        lockstep.join(lockstep.OBSERVERS)
         cls.record_base = rospy.get_param("/record_dir")
         if not os.path.isdir(cls.record_base):
             os.makedirs(cls.record_base)

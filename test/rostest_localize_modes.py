@@ -4,8 +4,7 @@
 Targets: EpisodeSetup.draw_targets(50 mm, seed 0), episodes 0, 2, 3, 4 and 5 (episode 1 is a
 source 200 mm from the start, at the edge of what any mode reaches). The stack runs on the
 lockstep clock (``lockstep.py``: simulated time advances when every node has done its step), so
-an episode's result depends on its target and noise seed only, not on the machine's load; the
-probe's noise of episode i is seeded with i. For each mode the node runs once per target and is
+the records do not depend on the machine's load; the probe's noise of episode i is seeded with i. For each mode the node runs once per target and is
 scored as the batched evaluation scores (``run_record.score_record`` against the ground-truth
 topic). The batched evaluation of the same mode is run here too (64 episodes, seed 0, the same
 targets and noise model) and gives what the ROS runs must do, since both run the same controller
@@ -98,7 +97,7 @@ class TestLocalizeModes(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         rospy.init_node("rostest_localize_modes")
-        lockstep.join()
+        lockstep.join(lockstep.OBSERVERS)
         cls.setup = episodes.EpisodeSetup.from_config()
         all_targets = cls.setup.draw_targets(SIGMA_MM, max(EPISODES) + 1, SEED)
         cls.targets = all_targets[list(EPISODES)]

@@ -10,7 +10,8 @@
 Waits use the order in which operating_state messages arrive, not their stamps, so that a
 robot whose clock is offset from ours (the dVRK often runs on another workstation) still
 works. Timeouts are wall-clock seconds. Every wait also returns early (False) on shutdown, and
-on FAULT (or DISABLED during a move).
+on FAULT (or DISABLED during a move). On a lockstep bench (``lockstep.py``) the waits poll at this
+process's turns and ``home``'s settling time counts simulated seconds.
 
 Fail-closed pieces the localisation node relies on:
 
@@ -244,7 +245,8 @@ class ArmClient(object):
 
     def _on_state(self, msg):
         with self._lock:
-            self._states.append((self._state_count, msg.state, msg.is_homed, msg.is_busy, lockstep.now()))
+            self._states.append((self._state_count, msg.state, msg.is_homed, msg.is_busy,
+                                 lockstep.arrival(msg.header.stamp)))
             self._state_count += 1
             del self._states[:-1000]
             self._lock.notify_all()

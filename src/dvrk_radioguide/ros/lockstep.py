@@ -13,7 +13,9 @@ clock publish the next turn. A participant is idle when it blocks in one of this
 
 Phases order the work inside one tick: ``PHYSICS`` (the mock PSM steps its joint model and
 publishes its state), then ``SENSORS`` (the simulated probe reads the pose just published), then
-``CONTROL`` (the localisation node and the test nodes, which see both). The clock skips turns in
+``CONTROL`` (the localisation node, which sees both), then ``OBSERVERS`` (test nodes and
+evaluation scripts, which see what the node did in the tick, and whose reactions, a fault
+injected, reach the others from the next tick on). The clock skips turns in
 which no participant is due, so time moves in jumps of whole ticks (``~step``, 5 ms) from one
 due turn to the next.
 
@@ -59,7 +61,10 @@ import socket
 import threading
 import time
 
-PHYSICS, SENSORS, CONTROL = 0, 1, 2
+PHYSICS, SENSORS, CONTROL, OBSERVERS = 0, 1, 2, 3
+#: Settle rounds of one turn at most: an exchange that goes on for longer (a participant that
+#: answers every message with another) moves on to the next turn, with a warning.
+MAX_ROUNDS = 20
 ENABLED_PARAM = "/lockstep/enabled"
 GO_TOPIC = "/lockstep/go"
 ACK_TOPIC = "/lockstep/ack"
@@ -146,6 +151,12 @@ class Schedule(object):
         now = (self.k, self.p)
         return sorted(n for n, a in self.acks.items() if self.due_turn(a) is not None and self.due_turn(a) <= now)
 
+    def settling(self):
+        """Participants that asked for a settle round before the current one (in a settle round:
+        those it is for)."""
+        return sorted(n for n, a in self.acks.items()
+                      if self.r > 0 and self._settle_round(a) is not None and self._settle_round(a) < self.r)
+
     def _settle_round(self, a):
         """The round of the current turn after which ``a`` wants to re-check, or None."""
         settle = a.get("settle")
@@ -207,7 +218,8 @@ class Schedule(object):
         round of the same turn if a participant asked to re-check after this one and something
         was sent in it; else the earliest turn a participant asks for (the next tick's phase 0
         when none asks)."""
-        if self.sent() != self.round_sent and any(self._settle_round(a) == self.r for a in self.acks.values()):
+        if self.r < MAX_ROUNDS and self.sent() != self.round_sent and \
+                any(self._settle_round(a) == self.r for a in self.acks.values()):
             return (self.k, self.p, self.r + 1)
         turns = [t for t in (self.due_turn(a) for a in self.acks.values()) if t is not None]
         k, p = min(turns) if turns else (self.k + 1, 0)
@@ -259,6 +271,9 @@ class _Wall(object):
     def now(self):
         return time.time()
 
+    def arrival(self, stamp):
+        return time.time()
+
     def participants(self):
         return ()
 
@@ -305,8 +320,12 @@ class Participant(object):
         self._acked_v = None    # the membership and pull of the last answer sent
         self._acked_pull = None
         self._left = False
+        self._settled = None    # the subscriptions and membership whose connections were last settled
         self._pub = _make_publisher(ACK_TOPIC, String)
+        # The clock's turns: on the shared topic when who takes part changes (and latched, for a
+        # newcomer), on this participant's own topic when a turn concerns it.
         self._subs = [rospy.Subscriber(GO_TOPIC, String, self._on_go, queue_size=10, tcp_nodelay=True),
+                      rospy.Subscriber(GO_TOPIC + name, String, self._on_go, queue_size=10, tcp_nodelay=True),
                       rospy.Subscriber("/clock", Clock, self._on_clock, queue_size=10, tcp_nodelay=True)]
 
     # -- what the clock says ------------------------------------------------------------------
@@ -315,6 +334,8 @@ class Participant(object):
         with self._cv:
             incoming = _Turn(int(d["k"]), int(d["p"]), int(d.get("r", 0)), int(d["t"]), int(d.get("v", 0)),
                              frozenset(d.get("names") or ()), frozenset(d.get("due") or ()))
+            if self._incoming is not None and incoming.key() <= self._incoming.key():
+                return  # an older turn, over the other topic
             if self._incoming is not None and incoming.v != self._incoming.v:
                 self._membership += 1
             self._incoming = incoming
@@ -436,6 +457,7 @@ class Participant(object):
         with self._cv:
             if self._left or rospy.is_shutdown():
                 return False
+            self._settle_connections()
             turn = self._turn
             # A poll in its own turn after sending something may wait for the answer: it asks for a
             # settle round, in which it re-checks once everything sent in this one is delivered.
@@ -468,6 +490,45 @@ class Participant(object):
                 self._deliveries_seen = self._deliveries
                 self._sent_seen = self._sent
 
+    def _settle_connections(self, timeout=2.0, latch_timeout=0.3):
+        """Before idling, after a new subscription or a change of who takes part: hold the clock
+        (on the wall clock) until every subscription of this process is connected to every
+        publisher the master lists for it, and each new latched connection has delivered its
+        message (or ``latch_timeout`` passed: a latched topic may have none yet). Connections come
+        up on the wall clock; a message that arrived a tick early or late with the machine's speed
+        would change what follows."""
+        from rospy import topics
+        import rosgraph
+
+        subs = dict(topics.get_topic_manager().subs)
+        key = (frozenset(subs), self._membership)
+        if key == self._settled:
+            return
+        self._settled = key
+        try:
+            state = rosgraph.Master(self.name).getSystemState()
+        except Exception:  # noqa: BLE001 - no master answer: nothing to wait for
+            return
+        wanted = {topic: set(nodes) for topic, nodes in state[0] if topic in subs}
+        start = time.time()
+        while time.time() - start < timeout and not self._rospy.is_shutdown():
+            waiting = False
+            for topic, impl in subs.items():
+                conns = [c for c in list(impl.connections or ()) if getattr(c, "socket", None) is not None]
+                if wanted.get(topic, set()) - {getattr(c, "callerid_pub", None) for c in conns}:
+                    waiting = True
+                elif time.time() - start < latch_timeout and any(
+                        getattr(c, "is_latched", False) and getattr(c, "latch", None) is None
+                        and getattr(c, "stat_num_msg", 0) == 0 for c in conns):
+                    waiting = True
+            if not waiting:
+                return
+            self._cv.release()
+            try:
+                time.sleep(0.005)
+            finally:
+                self._cv.acquire()
+
     def sleep_until(self, t):
         self.sleep_until_ns(to_ns(t))
 
@@ -497,6 +558,11 @@ class Participant(object):
 
     def now(self):
         return self._rospy.get_rostime().to_sec()
+
+    def arrival(self, stamp):
+        # A receive thread's ROS time may still be the tick before (the /clock message and the data
+        # come over different connections); the sender's stamp is the tick of the delivery.
+        return stamp.to_sec() if stamp is not None and not stamp.is_zero() else self.now()
 
     def participants(self):
         with self._cv:
@@ -701,6 +767,13 @@ def wait(cond=None, timeout=0.01):
 def now():
     """The clock a wait measures its settling time on: wall time, or ROS time in lockstep."""
     return _state["me"].now()
+
+
+def arrival(stamp):
+    """When a message stamped ``stamp`` arrived, on the clock ``now`` uses: the wall clock at its
+    arrival, or in lockstep the stamp (the tick it was published at, which is the tick it arrived
+    in), so that a receive thread's view of simulated time, which may lag by a tick, does not count."""
+    return _state["me"].arrival(stamp)
 
 
 def leave():

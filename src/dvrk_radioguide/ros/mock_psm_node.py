@@ -156,6 +156,7 @@ class MockPsmNode(object):
         # Time 0 of the mock (and of the ~fault/* times) is the stamp of the start-up
         # operating_state (DISABLED, latched), so a client can tell when the node started.
         self.start = rospy.get_rostime()
+        self._loop_time = self.start  # the ROS time of the loop's current step (see _ros_now)
         self._publish_events(self.mock.startup_events)
         self.prev_pose = None
         self.subs = [
@@ -199,17 +200,24 @@ class MockPsmNode(object):
                     return
             else:
                 self.injected.add(kind)
-            onset = rospy.get_rostime().to_sec()
+            onset = self._ros_now().to_sec()
         rospy.logwarn("mock_psm: fault injection: %s (%s)" % (msg.data.strip(), FAULT_COMMANDS[kind]))
         self.pub_onset.publish(String(json.dumps({"kind": msg.data.strip(), "t": onset})))
 
     # -- helpers ------------------------------------------------------------------------------
+    def _ros_now(self):
+        """ROS time. In lockstep, the time of the loop's last step: a subscriber callback's thread
+        may not yet have the /clock message of the tick its message came in (they come over
+        different connections), and a command then takes effect at the model's last tick, the same
+        however fast the machine is."""
+        return self._loop_time if lockstep.active() else rospy.get_rostime()
+
     def _now(self):
-        return (rospy.get_rostime() - self.start).to_sec()
+        return (self._ros_now() - self.start).to_sec()
 
     def _publish_operating_state(self, state, is_homed, is_busy):
         msg = OperatingState()
-        msg.header.stamp = rospy.get_rostime()
+        msg.header.stamp = self._ros_now()
         msg.state, msg.is_homed, msg.is_busy = state, is_homed, is_busy
         for _ in range(2 if self.duplicate else 1):
             self.pub[OPERATING_STATE].publish(msg)
@@ -307,7 +315,7 @@ class MockPsmNode(object):
 
     # -- the loop -----------------------------------------------------------------------------
     def _publish_state(self, now):
-        stamp = rospy.get_rostime()
+        stamp = self._ros_now()
         self._tick_count += 1
         aux = self._tick_count % self.aux_every == 0
         q, v, sp = self.mock.position, self.mock.velocity, self.mock.setpoint
@@ -320,7 +328,12 @@ class MockPsmNode(object):
             rospy.logwarn("mock_psm: fault injection: one NaN measured_js sample")
         if "nan_persist" in self.injected:
             measured[:] = np.nan
+        # A message nobody listens to is never sent: it is not built either (a topic's subscriber
+        # gets the messages from the tick it connects on, as from the real console).
+        listened = self._listened
         for topic, pos, vel in (("measured_js", measured, v), ("setpoint_js", sp, None)):
+            if topic == "setpoint_js" and not listened(topic):
+                continue
             msg = JointState()
             msg.header.stamp = stamp
             msg.name = self.joint_names
@@ -332,6 +345,8 @@ class MockPsmNode(object):
                 self._corrupt_measured_js(msg)
             self.pub[topic].publish(msg)
         for topic in ("jaw/measured_js", "jaw/setpoint_js") if aux else ():
+            if not listened(topic):
+                continue
             msg = JointState()
             msg.header.stamp = stamp
             msg.name = [psm_model.JAW_JOINT_NAME]
@@ -343,8 +358,8 @@ class MockPsmNode(object):
         noisy = self.noise_std > 0 and np.all(np.isfinite(measured))
         local_measured = self.kinematics.fk_jaw(measured) if noisy else local_true
         cartesian = [("measured_cp", local_measured)]
-        if aux and (self.pub["setpoint_cp"].get_num_connections() or self.pub["local/setpoint_cp"].get_num_connections()):
-            cartesian.append(("setpoint_cp", self.kinematics.fk_jaw(sp)))  # an FK only for someone listening
+        if aux and (listened("setpoint_cp") or listened("local/setpoint_cp")):
+            cartesian.append(("setpoint_cp", self.kinematics.fk_jaw(sp)))
         for topic, local in cartesian:
             if topic == "measured_cp" and "stop_measured_cp" in self.injected:
                 continue
@@ -352,6 +367,8 @@ class MockPsmNode(object):
             if aux:
                 frames.append(("local/", local, "%s_RCM" % self.arm))
             for prefix, m, frame in frames:
+                if not listened(prefix + topic):
+                    continue
                 msg = PoseStamped()
                 msg.header.stamp = stamp
                 msg.header.frame_id = frame
@@ -371,6 +388,9 @@ class MockPsmNode(object):
             twist.twist.angular.x, twist.twist.angular.y, twist.twist.angular.z = ang.tolist()
         self.prev_pose = pose
         self.pub["measured_cv"].publish(twist)
+
+    def _listened(self, topic):
+        return self.pub[topic].get_num_connections() > 0
 
     def _corrupt_measured_js(self, msg):
         """The injected measured_js faults (names, length, stamps)."""
@@ -395,6 +415,7 @@ class MockPsmNode(object):
         model_time = None
         while not rospy.is_shutdown():
             with self.lock:
+                self._loop_time = rospy.get_rostime()
                 now = self._now()
                 if self.fault_at >= 0 and now >= self.fault_at:
                     self.fault_at = -1.0

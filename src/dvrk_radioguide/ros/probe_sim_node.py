@@ -72,6 +72,7 @@ class ProbeSimNode(object):
         rospy.Subscriber("~fault/inject", String, self._on_inject, queue_size=10)
         self.pose = None
         self.pose_received = None
+        self.loop_time = rospy.get_rostime()
         self.pub_reading = rospy.Publisher(READING_TOPIC, ProbeReading, queue_size=10)
         self.pub_cps = rospy.Publisher(CPS_TOPIC, Float64, queue_size=10)
         self.pub_truth = rospy.Publisher(GROUND_TRUTH_TOPIC, PointStamped, queue_size=1, latch=True)
@@ -87,11 +88,15 @@ class ProbeSimNode(object):
             return
         self.stopped_by_inject = kind == "stop"
         rospy.logwarn("gamma_probe_sim: fault injection: %s" % kind)
-        self.pub_onset.publish(String(json.dumps({"kind": kind, "t": rospy.get_rostime().to_sec()})))
+        # In lockstep the onset is the reading loop's last step (a callback's thread may lag a tick).
+        onset = self.loop_time if lockstep.active() else rospy.get_rostime()
+        self.pub_onset.publish(String(json.dumps({"kind": kind, "t": onset.to_sec()})))
 
     def _on_pose(self, msg):
         self.pose = pose_to_matrix(msg.pose)
-        self.pose_received = rospy.get_rostime()
+        # In lockstep the mock's stamp is the tick of the delivery (this thread's clock may lag it).
+        stamped = lockstep.active() and not msg.header.stamp.is_zero()
+        self.pose_received = msg.header.stamp if stamped else rospy.get_rostime()
 
     def _publish_truth(self):
         msg = PointStamped()
@@ -128,7 +133,7 @@ class ProbeSimNode(object):
             index = rospy.get_rostime().to_nsec() // period_ns if lockstep.active() else cycle
             if index % poll_every == 0:
                 self._poll_target()
-            now = rospy.get_rostime()
+            now = self.loop_time = rospy.get_rostime()
             stopped = (self.stop_at >= 0 and (now - start).to_sec() >= self.stop_at) or self.stopped_by_inject
             fresh = self.pose is not None and (now - self.pose_received).to_sec() <= self.max_pose_age
             if stopped:

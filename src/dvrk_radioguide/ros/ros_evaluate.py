@@ -2,8 +2,11 @@
 
 N episodes of one mode and spread: the targets are the batched evaluation's
 (``EpisodeSetup.draw_targets(sigma, N, seed)``), each played by the real node against the mock
-PSM and the simulated probe (``launch/sim_stack.launch``, ``/clock`` at ``--speed`` x real
-time, its own master on ``--port``), scored from the ground-truth topic like
+PSM and the simulated probe (``launch/sim_stack.launch`` on its own master on ``--port``), on the
+lockstep clock (``ros/lockstep.py``: as fast as the nodes go, and the same results however
+loaded the machine; the probe's noise of episode i seeded with seed + i), or with
+``--no-lockstep`` on a ``/clock`` paced at ``--speed`` x real time; scored from the ground-truth
+topic like
 ``evaluation.run_episodes`` scores a simulated episode, and printed with
 ``evaluation.format_table``. Unless ``--no-batched``, the batched evaluation of the same mode,
 targets and seed is run too and printed beside, with the per-episode agreement.
@@ -27,7 +30,10 @@ def _build_parser():
     p.add_argument("--first", type=int, default=0, help="first episode index (targets first .. first+runs-1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the targets (and of the batched run)")
     p.add_argument("--noise", default="paper", choices=("paper", "poisson"))
-    p.add_argument("--speed", type=float, default=2.0, help="simulated seconds per wall second")
+    p.add_argument("--speed", type=float, default=2.0,
+                   help="simulated seconds per wall second (--no-lockstep; with lockstep: at most that, 0: no cap)")
+    p.add_argument("--no-lockstep", action="store_true",
+                   help="a /clock paced on the wall clock instead of the lockstep clock (results then depend on load)")
     p.add_argument("--port", type=int, default=11611, help="port of the ROS master started for this run")
     p.add_argument("--out", default=os.path.join("results", "ros_evaluation"), help="output folder")
     p.add_argument("--no-batched", action="store_true", help="skip the batched evaluation beside")
@@ -64,7 +70,9 @@ def _results(scores, targets):
 
 
 def main(argv=None, print_fn=print):
-    args = _build_parser().parse_args(argv)
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    args.speed_is_default = args.speed == parser.get_default("speed")
     from ..sim import episodes
     from ..sim.evaluation import evaluate, format_table, score
 
@@ -76,10 +84,13 @@ def main(argv=None, print_fn=print):
     env.setdefault("ROS_HOSTNAME", "localhost")
     os.environ.update({"ROS_MASTER_URI": env["ROS_MASTER_URI"], "ROS_HOSTNAME": env["ROS_HOSTNAME"]})
     stack_log = open(os.path.join(args.out, "stack.log"), "w")
+    lockstep_args = [] if args.no_lockstep else [
+        "lockstep:=true", "max_speed:=%g" % (0.0 if args.speed_is_default else args.speed),
+        "expect:=/mock_psm /gamma_probe_sim /ros_evaluate"]
     stack = subprocess.Popen(
         ["roslaunch", "-p", str(args.port), "dvrk_radioguide", "sim_stack.launch", "sim_time:=true",
          "speed:=%g" % args.speed, "noise:=%s" % args.noise, "seed:=%d" % args.seed,
-         "target:=%s" % " ".join("%.9f" % v for v in targets[0])],
+         "target:=%s" % " ".join("%.9f" % v for v in targets[0])] + lockstep_args,
         stdout=stack_log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
     scores = []
     t0 = time.time()
@@ -101,9 +112,12 @@ def main(argv=None, print_fn=print):
                 raise RuntimeError("the simulated stack did not come up (see %s)" % stack_log.name)
             time.sleep(0.5)
         rospy.init_node("ros_evaluate", disable_signals=True)
+        from . import lockstep
+
+        lockstep.join(lockstep.OBSERVERS)  # sees each tick after the node, holds the clock between episodes
         runner = StackEpisodes(args.mode, os.path.join(args.out, "records"),
                                node_params=dict(_node_params(args.node_param), noise=args.noise),
-                               timeout_s=args.timeout_s,
+                               timeout_s=args.timeout_s, seed=None if args.no_lockstep else args.seed,
                                start_tip=start_tip, radius_mm=setup.radius_mm,
                                max_phase1_steps=setup.max_phase1_steps, max_phase2_steps=setup.max_phase2_steps)
         for i, target in enumerate(targets):
@@ -137,8 +151,9 @@ def main(argv=None, print_fn=print):
         agreement = float(np.mean(bres_success == res.success))
     table = format_table(rows)
     print_fn(table)
-    lines = ["Targets: EpisodeSetup.draw_targets(%g mm, %d, seed %d, first %d); noise %s; /clock at %g x real time."
-             % (args.sigma_mm, args.runs, args.seed, args.first, args.noise, args.speed),
+    clock = "/clock at %g x real time" % args.speed if args.no_lockstep else "the lockstep clock"
+    lines = ["Targets: EpisodeSetup.draw_targets(%g mm, %d, seed %d, first %d); noise %s; %s."
+             % (args.sigma_mm, args.runs, args.seed, args.first, args.noise, clock),
              "Wall time %.0f s for %d ROS episodes." % (time.time() - t0, len(scores))]
     if agreement is not None:
         lines.append("Per-episode agreement of success (ROS vs batched, same targets): %.3f" % agreement)

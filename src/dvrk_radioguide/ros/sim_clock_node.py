@@ -90,7 +90,8 @@ class LockstepClock(object):
         self.reported = None     # the turn whose wait was last reported
         rospy.set_param(ls.ENABLED_PARAM, True)
         self.pub_clock = ls._make_publisher("/clock", Clock, latch=True)
-        self.pub_go = ls._make_publisher(ls.GO_TOPIC, String, latch=True)
+        self.pub_go = ls._make_publisher(ls.GO_TOPIC, String, latch=True)   # to all: a change of who takes part
+        self.pub_own = {}   # name -> its own turn topic: a turn goes to those it concerns only
         self.pub_who = rospy.Publisher(ls.PARTICIPANTS_TOPIC, String, queue_size=10, latch=True)
         self.sub = rospy.Subscriber(ls.ACK_TOPIC, String, self._on_ack, queue_size=1000, tcp_nodelay=True)
         trace = os.environ.get("DVRK_LOCKSTEP_TRACE")
@@ -103,11 +104,20 @@ class LockstepClock(object):
         if s.k != self.published_tick:
             self.pub_clock.publish(Clock(clock=rospy.Time(nsecs=t_ns)))
             self.published_tick = s.k
-        data = json.dumps({"k": s.k, "p": s.p, "r": s.r, "t": t_ns, "v": s.version, "names": s.names,
-                           "due": s.due_now()}, separators=(",", ":"))
-        self.pub_go.publish(String(data))
+        due = s.due_now()
+        data = String(json.dumps({"k": s.k, "p": s.p, "r": s.r, "t": t_ns, "v": s.version, "names": s.names,
+                                  "due": due}, separators=(",", ":")))
+        if again or not s.acks or not self.pub_own:
+            self.pub_go.publish(data)
+        else:
+            # Those whose turn it is, and in a settle round those that asked for it; the others
+            # need not hear of it (their last answer stands until their turn).
+            for name in set(due) | set(s.settling()):
+                pub = self.pub_own.get(name)
+                if pub is not None:
+                    pub.publish(data)
         if self.trace:
-            self.trace.write("G %.6f %s\n" % (time.time(), data))
+            self.trace.write("G %.6f %s\n" % (time.time(), data.data))
         if not again:
             self.turns += 1
             self.turn_wall = time.time()
@@ -155,7 +165,13 @@ class LockstepClock(object):
     def _maybe_advance(self):
         s = self.schedule
         if s.acks and s.quiescent() and not self._waiting_for_expected():
-            self._advance(s.next_turn())
+            turn = s.next_turn()
+            if s.r + 1 == ls.MAX_ROUNDS and turn == (s.k, s.p, s.r + 1):
+                rospy.logwarn("sim_clock: t = %.3f s (phase %d): %d settle rounds, the last one asked by %s; the "
+                              "next turn comes after one more" % (
+                                  s.time_ns() * 1e-9, s.p, ls.MAX_ROUNDS,
+                                  ", ".join(n for n, a in s.acks.items() if s._settle_round(a) == s.r)))
+            self._advance(turn)
 
     # -- acknowledgements ---------------------------------------------------------------------
     def _on_ack(self, msg):
@@ -173,11 +189,13 @@ class LockstepClock(object):
             if ack.get("bye"):
                 if name in s.acks:
                     s.leave(name)
+                    self._unpublish(name)
                     rospy.loginfo("sim_clock: %s left the lockstep" % name)
                     self._membership_changed()
             else:
                 if name not in s.acks:
                     s.join(name)
+                    self.pub_own[name] = ls._make_publisher(ls.GO_TOPIC + name, String, latch=True)
                     rospy.loginfo("sim_clock: %s joined the lockstep at t = %.3f s" % (name, s.time_ns() * 1e-9))
                     self._membership_changed()
                 s.ack(name, ack)
@@ -193,8 +211,14 @@ class LockstepClock(object):
                 return True
         return False
 
+    def _unpublish(self, name):
+        pub = self.pub_own.pop(name, None)
+        if pub is not None:
+            pub.unregister()
+
     def _drop(self, name, reason):
         self.schedule.leave(name)
+        self._unpublish(name)
         t = self.schedule.time_ns() * 1e-9
         self.dropped.append({"name": name, "reason": reason, "t": t})
         rospy.logwarn("sim_clock: dropped %s from the lockstep at t = %.3f s: %s" % (name, t, reason))

@@ -8,11 +8,11 @@ until it shows the new source, and ``hybrid_localize.py`` runs as a subprocess w
 ``scripts/ros_evaluate.py`` and the end-to-end rostests; the caller has called ``rospy.init_node``
 (and ``lockstep.join()``, on a lockstep bench).
 
-On a lockstep bench (``lockstep.py``) an episode is a function of its target and seed only, however
-loaded the machine: the probe's noise restarts from ``seed + index`` with each target; the caller
-holds the clock (simulated time stands still) from the moment the node has left the lockstep until
-the next node has joined it, so every episode starts at the same point of the bench's loops (the
-probe's polls of its target, every 0.5 s of simulated time).
+On a lockstep bench (``lockstep.py``) a sequence of episodes gives the same records however loaded
+the machine: the probe's noise restarts from ``seed + index`` with each target, and the caller
+holds the clock (simulated time stands still) while a node starts, until it has joined the
+lockstep, and from the moment it has left it until its process is gone. (An episode still
+depends on the ones before it in the same bench: the arm starts where the last one left it.)
 """
 import os
 import subprocess
