@@ -92,6 +92,7 @@ class TestFaultInjection(unittest.TestCase):
     def setUpClass(cls):
         rospy.init_node("rostest_fault_injection")
         lockstep.join(lockstep.OBSERVERS)
+        lockstep_report()  # subscribed before any wait
         cls.record_base = rospy.get_param("/record_dir")
         if not os.path.isdir(cls.record_base):
             os.makedirs(cls.record_base)

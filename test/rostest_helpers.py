@@ -91,13 +91,22 @@ def state_tuples(messages):
     return [(m.state, m.is_homed, m.is_busy) for m in messages]
 
 
+_report = {"sub": None, "msg": None}
+
+
 def lockstep_report(timeout=10.0):
-    """The lockstep clock's latched report (``{"names", "dropped", "written_off"}``), or None when
-    the bench has no lockstep clock."""
+    """The lockstep clock's latched report (``{"names", "dropped", "written_off"}``), the latest
+    one, or None when the bench has no lockstep clock. The first call subscribes (and holds the
+    clock until the report is in); call it before a test's waits."""
     if not lockstep.enabled():
         return None
-    try:
-        msg = rospy.wait_for_message(lockstep.PARTICIPANTS_TOPIC, String, timeout=timeout)
-    except rospy.ROSException:
-        return None
-    return json.loads(msg.data)
+    if _report["sub"] is None:
+        def keep(msg):
+            _report["msg"] = msg
+
+        _report["sub"] = rospy.Subscriber(lockstep.PARTICIPANTS_TOPIC, String, keep, queue_size=10)
+        deadline = time.time() + timeout
+        while _report["msg"] is None and time.time() < deadline and not rospy.is_shutdown():
+            time.sleep(0.01)
+    msg = _report["msg"]
+    return None if msg is None else json.loads(msg.data)

@@ -98,6 +98,7 @@ class TestLocalizeModes(unittest.TestCase):
     def setUpClass(cls):
         rospy.init_node("rostest_localize_modes")
         lockstep.join(lockstep.OBSERVERS)
+        lockstep_report()  # subscribed before any wait
         cls.setup = episodes.EpisodeSetup.from_config()
         all_targets = cls.setup.draw_targets(SIGMA_MM, max(EPISODES) + 1, SEED)
         cls.targets = all_targets[list(EPISODES)]

@@ -49,6 +49,7 @@ class TestLockstepClock(unittest.TestCase):
     def setUpClass(cls):
         rospy.init_node("rostest_lockstep_clock")
         cls.me = lockstep.join(lockstep.OBSERVERS)
+        lockstep_report()  # subscribed before any wait
         cls.js = Recorder("/PSM1/measured_js", JointState)
         cls.cp = Recorder("/PSM1/measured_cp", PoseStamped)
         cls.readings = Recorder(READING_TOPIC, ProbeReading)

@@ -539,20 +539,20 @@ class Participant(object):
     def wait(self, cond=None, timeout=0.01):
         """A poll point: returns ``timeout`` simulated seconds on (the next tick at least), in the
         caller's own phase, or at its first own phase after a message from another participant;
-        in its own turn, also once everything it sent in it is delivered (a settle round). On the
-        wall clock ``timeout`` counts too, from 1 s up, so that a caller's wall deadlines still run
-        while someone holds the clock."""
+        in its own turn, also once everything it sent in it is delivered (a settle round). Never
+        on the wall clock: a participant that ran while the clock takes it for idle would race the
+        others (while someone holds the clock, the clock's ``~participant_timeout`` ends that)."""
         turn = self._turn
         now = self._rospy.get_rostime().to_nsec()
         due = now + max(to_ns(timeout), 1)
         if turn is not None and turn.p < self.phase and due <= turn.t:
             due = turn.t  # this tick's own phase is still to come
         if cond is None:
-            self._block(due, "poll", max(timeout, 1.0))
+            self._block(due, "poll")
             return
         saved = _release(cond)
         try:
-            self._block(due, "poll", max(timeout, 1.0))
+            self._block(due, "poll")
         finally:
             _acquire(cond, saved)
 

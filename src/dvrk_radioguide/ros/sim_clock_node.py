@@ -88,6 +88,8 @@ class LockstepClock(object):
         self.pace = None         # (wall, sim ns) the pacing counts from
         self.published_tick = None
         self.reported = None     # the turn whose wait was last reported
+        self.pending_since = {}  # name -> wall time the clock began to wait for it
+        self.in_flight_since = None
         rospy.set_param(ls.ENABLED_PARAM, True)
         self.pub_clock = ls._make_publisher("/clock", Clock, latch=True)
         self.pub_go = ls._make_publisher(ls.GO_TOPIC, String, latch=True)   # to all: a change of who takes part
@@ -234,19 +236,25 @@ class LockstepClock(object):
                 return
             waited = now - self.turn_wall
             pending = s.pending()
+            # Each participant's wait counts from when the clock began to wait for it.
+            self.pending_since = {n: self.pending_since.get(n, now) for n in pending}
+            in_flight = s.in_flight() if not pending else {}
+            self.in_flight_since = (self.in_flight_since or now) if in_flight else None
             if waited > 5.0 and self.reported != (s.k, s.p):
                 self.reported = (s.k, s.p)
                 rospy.logwarn("sim_clock: t = %.3f s (phase %d) waits for %.0f s (wall) on %s" % (
                     s.time_ns() * 1e-9, s.p, waited, ", ".join(pending) if pending else "messages in flight: %s" % (
-                        ", ".join("%s -> %s: %+d" % v for v in s.in_flight().values()))))
+                        ", ".join("%s -> %s: %+d" % v for v in in_flight.values()))))
             for name in pending:
-                if waited > 1.0 and not self._alive(name):
+                held = now - self.pending_since[name]
+                if held > 1.0 and not self._alive(name):
                     self._drop(name, "its process ended without leaving (no connection)")
-                elif waited > self.participant_timeout:
+                elif held > self.participant_timeout:
                     self._drop(name, "no acknowledgement for %.0f s (wall): it waits on something that needs "
-                                     "simulated time while it holds the clock" % waited)
-            if not s.pending() and s.in_flight() and now - self.last_ack_wall > self.lost_timeout:
+                                     "simulated time while it holds the clock" % held)
+            if in_flight and now - self.in_flight_since > self.lost_timeout:
                 lost = s.forgive()
+                self.in_flight_since = None
                 self.written_off += sum(max(d, 0) for _, _, d in lost.values())
                 rospy.logwarn("sim_clock: written off as lost after %.0f s: %s" % (
                     self.lost_timeout, ", ".join("%s -> %s: %+d" % v for v in lost.values())))
