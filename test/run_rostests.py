@@ -4,13 +4,19 @@
 rostest's exit status is checked (never `--text`, which hides failures), and the counts come
 from its summary, so a launch file whose test nodes ran nothing is a failure too. Each test's
 full output goes to build/test_results/<name>.log; the last line is `N passed, N failed`.
-Usage: run_rostests.py [NAME ...]   (names without .test; default: all)
+
+The tests on the lockstep clock (their launch file sets the bench's ``lockstep`` to true) give
+the same results however loaded the machine, so they run ``--jobs`` at a time (default 2, or
+$ROSTEST_JOBS), each on a master of its own; the wall-clock ones (about the machine, or about
+wall-time behaviour) run after them, one at a time, with nothing else of this suite running.
+Usage: run_rostests.py [--jobs N] [NAME ...]   (names without .test; default: all)
 """
 import glob
 import os
 import re
 import subprocess
 import sys
+import threading
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -28,7 +34,33 @@ def summary_counts(output):
     return int(tests.group(1)), int(errors.group(1)), int(failures.group(1))
 
 
+def on_lockstep(path):
+    """Whether the launch file runs its bench on the lockstep clock."""
+    with open(path) as f:
+        return re.search(r'<arg\s+name="lockstep"\s+value="true"\s*/>', f.read()) is not None
+
+
+def run_one(path, env):
+    """(name, ok, tests, failed, seconds, output) of one launch file."""
+    name = os.path.splitext(os.path.basename(path))[0]
+    start = time.time()
+    proc = subprocess.run(
+        ["rostest", "--results-base-dir", RESULTS, "dvrk_radioguide", os.path.basename(path)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, universal_newlines=True,
+    )
+    with open(os.path.join(RESULTS, name + ".log"), "w") as out:
+        out.write(proc.stdout)
+    counts = summary_counts(proc.stdout)
+    ok = proc.returncode == 0 and counts is not None and counts[0] > 0 and counts[1] == counts[2] == 0
+    ntests = counts[0] if counts else 0
+    bad = 0 if ok else max((counts[1] + counts[2]) if counts else 1, 1)
+    return name, ok, ntests, bad, time.time() - start, proc.stdout
+
+
 def main(argv):
+    jobs = int(os.environ.get("ROSTEST_JOBS", "2"))
+    if argv[:1] == ["--jobs"]:
+        jobs, argv = int(argv[1]), argv[2:]
     files = sorted(glob.glob(os.path.join(HERE, "*.test")))
     if argv:
         files = [f for f in files if os.path.splitext(os.path.basename(f))[0] in argv]
@@ -39,32 +71,41 @@ def main(argv):
     env = dict(os.environ)
     env.setdefault("ROS_HOSTNAME", "localhost")
     env.pop("ROS_IP", None)
-    passed = failed = 0
+    totals = {"passed": 0, "failed": 0}
+    lock = threading.Lock()
+
+    def report(result):
+        name, ok, ntests, bad, seconds, output = result
+        with lock:
+            totals["passed"] += ntests - min(bad, ntests) if not ok else ntests
+            totals["failed"] += bad
+            print("%-40s %s  (%s tests, %.1f s, log %s)" % (
+                name, "ok" if ok else "FAILED", ntests, seconds,
+                os.path.relpath(os.path.join(RESULTS, name + ".log"), ROOT)), flush=True)
+            if not ok:
+                print("\n".join("    " + line for line in output.splitlines()[-30:]), flush=True)
+
+    lockstep_files = [f for f in files if on_lockstep(f)]
+    queue = list(lockstep_files)
+
+    def worker():
+        while True:
+            with lock:
+                if not queue:
+                    return
+                path = queue.pop(0)
+            report(run_one(path, env))
+
+    threads = [threading.Thread(target=worker) for _ in range(max(1, min(jobs, len(queue))))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
     for path in files:
-        name = os.path.splitext(os.path.basename(path))[0]
-        log = os.path.join(RESULTS, name + ".log")
-        start = time.time()
-        proc = subprocess.run(
-            ["rostest", "--results-base-dir", RESULTS, "dvrk_radioguide", os.path.basename(path)],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, universal_newlines=True,
-        )
-        with open(log, "w") as out:
-            out.write(proc.stdout)
-        counts = summary_counts(proc.stdout)
-        ok = proc.returncode == 0 and counts is not None and counts[0] > 0 and counts[1] == counts[2] == 0
-        ntests = counts[0] if counts else 0
-        if ok:
-            passed += ntests
-        else:
-            bad = (counts[1] + counts[2]) if counts else 1
-            failed += max(bad, 1)
-            passed += max(ntests - bad, 0)
-        print("%-40s %s  (%s tests, %.1f s, log %s)" % (
-            name, "ok" if ok else "FAILED", ntests, time.time() - start, os.path.relpath(log, ROOT)))
-        if not ok:
-            print("\n".join("    " + line for line in proc.stdout.splitlines()[-30:]))
-    print("rostest: %d passed, %d failed" % (passed, failed))
-    return 0 if failed == 0 else 1
+        if path not in lockstep_files:
+            report(run_one(path, env))
+    print("rostest: %d passed, %d failed" % (totals["passed"], totals["failed"]))
+    return 0 if totals["failed"] == 0 else 1
 
 
 if __name__ == "__main__":

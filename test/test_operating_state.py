@@ -2,7 +2,7 @@
 import pytest
 
 from dvrk_radioguide.robot.operating_state import (
-    ACCEPTED, COMMANDS, DISABLED, ENABLED, ERROR, FAULT, OPERATING_STATE, PAUSED, STATUS, UNDEFINED, WARNING,
+    COMMANDS, DISABLED, ENABLED, ERROR, FAULT, OPERATING_STATE, PAUSED, STATUS, UNDEFINED, WARNING,
     Event, OperatingState, PsmStateMachine, tracking_error_text,
 )
 
@@ -73,7 +73,9 @@ SITUATIONS = {
     "FAULT (FAULT)": faulted,
 }
 
-# (situation, command) -> (state, is_homed, is_busy) afterwards, for every accepted pair.
+# What the dVRK 2.2 console does (shared/dvrk_interface.md), written here independently of the
+# module's tables: (situation, command) -> (state, is_homed, is_busy) afterwards, for every pair
+# the console accepts. Every other pair must answer with the console's warning and change nothing.
 ACCEPTED_OUTCOMES = {
     ("DISABLED (DISABLED)", "enable"): (ENABLED, False, False),
     ("DISABLED (DISABLED)", "disable"): (DISABLED, False, False),
@@ -111,26 +113,14 @@ def test_every_state_command_pair(situation, command):
     events = sm.command(command, 5.0)
     key = (situation, command)
     if key in ACCEPTED_OUTCOMES:
-        assert command in ACCEPTED[before[0]]
         assert warnings(events) == []
         assert (sm.state, sm.is_homed, sm.is_busy) == ACCEPTED_OUTCOMES[key]
         expected_op = [] if ACCEPTED_OUTCOMES[key] == before else [ACCEPTED_OUTCOMES[key]]
         assert op_states(events) == expected_op
     else:
-        assert command not in ACCEPTED[before[0]]
         assert events == [Event(WARNING, 'PSM1: command "%s" is not supported in state "%s"'
                                 % (command, situation), 5.0)]
         assert (sm.state, sm.is_homed, sm.is_busy) == before
-
-
-def test_the_table_matches_the_dvrk_interface_notes():
-    assert ACCEPTED == {
-        UNDEFINED: (),
-        DISABLED: ("enable", "disable", "unhome"),
-        ENABLED: ("enable", "disable", "pause", "home", "unhome"),
-        PAUSED: ("disable", "pause", "resume", "unhome"),
-        FAULT: ("disable", "unhome"),
-    }
 
 
 def test_warning_texts_match_the_real_console():
