@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from .. import paths
-from ..config import Field, load_config
+from ..config import Field, load_config, validate_section
 from ..robot import psm_model
 
 CONFIG_NAME = "safety.yaml"
@@ -59,8 +59,6 @@ class SafetyEnvelope(object):
     """Joint limits with a margin, per-cycle step limits, tip speed and a Cartesian box."""
 
     def __init__(self, kinematics, section=None, control_period_s=0.1):
-        from ..config import validate_section
-
         self.cfg = validate_section(section, SAFETY_SCHEMA, "safety.yaml: envelope")
         if not control_period_s > 0:
             raise ValueError("control_period_s must be > 0, got %r" % (control_period_s,))
@@ -216,8 +214,6 @@ class BatchedSafetyEnvelope(object):
     HALVINGS = 40
 
     def __init__(self, kinematics, n, section=None, control_period_s=0.1):
-        from ..config import validate_section
-
         self.cfg = validate_section(section, SAFETY_SCHEMA, "safety.yaml: envelope")
         if not control_period_s > 0:
             raise ValueError("control_period_s must be > 0, got %r" % (control_period_s,))

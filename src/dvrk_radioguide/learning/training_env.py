@@ -31,6 +31,7 @@ from ..control.observation import ObservationBuilder
 from ..control.policy_network import NETWORK_SCHEMA
 from ..control.policy_observation import OBSERVATION_SCHEMA
 from ..control.policy_modes import HybridController
+from .ppo import PPO_SCHEMA
 from .rewards import REWARD_SCHEMA, Reward
 from ..sim.simulator import BatchedSimulator, default_kinematics
 
@@ -45,8 +46,6 @@ POLICY_CONFIG = "policy.yaml"
 
 
 def policy_schemas():
-    from .ppo import PPO_SCHEMA
-
     return {"observation": OBSERVATION_SCHEMA, "network": NETWORK_SCHEMA, "reward": REWARD_SCHEMA,
             "ppo": PPO_SCHEMA, "training": TRAINING_SCHEMA}
 

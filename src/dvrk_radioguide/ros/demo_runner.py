@@ -11,6 +11,8 @@ import subprocess
 import sys
 
 from .. import paths
+from ..run.operator_console import format_summary
+from ..run.run_record import read_summary
 
 
 def _arg_value(args, name):
@@ -27,9 +29,6 @@ def run_folders(base):
 
 
 def main(argv=None, print_fn=print):
-    from ..run.operator_console import format_summary
-    from ..run.run_record import read_summary
-
     args = list(sys.argv[1:] if argv is None else argv)
     if _arg_value(args, "auto_confirm") is None:
         args.append("auto_confirm:=true")

@@ -41,11 +41,10 @@ import torch
 from . import episodes as episodes_mod
 from ..control.protocol import NOISE_NAMES
 from ..control.controller import PHASE_POLICY, PHASE_SCAN
+from ..control.modes import MODES, make_controller
 from ..probe.cps_filter import BatchedCpsKalman
 from ..control.observation import ObservationBuilder
 from .simulator import BatchedSimulator, SimulatorError, default_kinematics, resolve_device, resolve_dtype
-
-MODES = ("scan", "drl", "hybrid")
 
 #: The paper's simulation results (Tables I and II): success rate per spread, and mean steps
 #: (Phase I, Phase II) among successes; scan mode's steps are only "High" there.
@@ -87,20 +86,11 @@ def wilson_interval(successes, n, z=Z_95):
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def _factory():
-    """``modes.make_controller``, imported when first needed (the modes arrive in stages)."""
-    try:
-        from ..control.modes import make_controller
-    except ImportError as exc:
-        raise EvaluationError("no controllers available: dvrk_radioguide.modes cannot be imported (%s)" % exc)
-    return make_controller
-
-
 def make_mode_controller(mode, n, kinematics, noise_setting, device, factory=None):
     """``make_controller(mode, ...)``, with an ``EvaluationError`` naming the mode if it fails."""
     if mode not in MODES:
-        raise EvaluationError("unknown mode %r; the modes are %s" % (mode, ", ".join(MODES)))
-    factory = _factory() if factory is None else factory
+        raise EvaluationError("unknown mode %r; the modes are %s" % (mode, ", ".join(sorted(MODES))))
+    factory = make_controller if factory is None else factory
     try:
         return factory(mode, n, kinematics, noise_setting.params, noise_setting.noise, config=None,
                        device=str(device))
@@ -410,7 +400,7 @@ def build_parser(setup=None):
         prog="evaluate.py",
         description="Evaluate localisation modes in the batched simulator with the paper's protocol "
                     "(config/episodes.yaml, docs/episodes.md).")
-    parser.add_argument("--mode", nargs="+", choices=MODES, default=["scan"], help="modes to evaluate")
+    parser.add_argument("--mode", nargs="+", choices=sorted(MODES), default=["scan"], help="modes to evaluate")
     parser.add_argument("--sigma-mm", nargs="+", type=_number(0.0, False, "--sigma-mm"), default=sigmas,
                         help="target spreads (standard deviation, mm); default %s" % sigmas)
     parser.add_argument("--runs", type=_positive_int, default=ev["runs"], help="episodes per mode and spread")

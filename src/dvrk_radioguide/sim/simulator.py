@@ -30,6 +30,7 @@ import torch
 from .. import config, paths
 from ..robot import psm_model
 from ..robot.batched_kinematics import BatchedPsmKinematics
+from ..robot.kinematics import PsmKinematics
 from ..probe.counting_noise import NoiseModel
 from ..robot.joint_model import JOINT_MODEL_SCHEMA, ServoJointModel, interpolate_setpoints
 from ..probe.probe_model import ProbeParams, detection_geometry, expected_cps_dist_angle
@@ -81,8 +82,6 @@ def load_joint_model(path=None):
 
 def default_kinematics(dtype=torch.float64, device="cpu"):
     """``BatchedPsmKinematics`` with the probe transform of ``config/kinematics.yaml``."""
-    from ..robot.kinematics import PsmKinematics  # KDL; only needed to read the probe transform
-
     return BatchedPsmKinematics.from_kinematics(PsmKinematics.from_config(), dtype=resolve_dtype(dtype),
                                                 device=resolve_device(device))
 
