@@ -14,7 +14,7 @@ probe_model:
   # trocar, so its housing is at most 12 mm across; less about 1 mm of housing and shielding
   # each side leaves a crystal of about 10 mm diameter, r = 5 mm. It sets the on-axis fall-off
   # (d = 10 mm: 9.5 cps at r = 5 against 4.0 at r = 3 and 16.0 at r = 7) and the cone
-  # atan(2r/l) = 20.7 deg within which f = 1 (see /work/shared/probe_signal_budget.md).
+  # atan(2r/l) = 20.7 deg within which f = 1 (docs/probe_model.md, "Signal budget").
   # The contact rate C1/2 + C2 = 87.2 cps does not depend on r.
   r_mm: 5.0
   # Source activity relative to the paper's calibration source (multiplies the C1 term) and

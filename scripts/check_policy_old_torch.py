@@ -11,7 +11,7 @@ differs by more than ``--atol`` (float32 matrix products of different torch buil
 in the last bits, hence a tolerance rather than equality). Not part of CI: it needs a second
 interpreter with numpy and PyYAML.
 
-Usage: check_policy_old_torch.py --python /tmp/venv38/bin/python [--policy policies/hybrid_ppo.pt] [--atol 1e-6]
+Usage: check_policy_old_torch.py --python <a Python 3.8 venv with torch 1.13 or 2.4>/bin/python [--policy policies/hybrid_ppo.pt] [--atol 1e-6]
 (``--emit`` is the internal mode the other interpreter runs: it prints its results as JSON.)
 """
 import argparse

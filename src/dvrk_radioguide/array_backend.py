@@ -10,7 +10,7 @@ import numpy as np
 
 
 
-class _NumpyOps(object):
+class _NumpyOps:
     """The handful of array operations the probe and joint models need, on numpy."""
 
     name = "numpy"
@@ -81,7 +81,7 @@ class _NumpyOps(object):
         return np.repeat(x[None], n, axis=0)
 
 
-class _TorchOps(object):
+class _TorchOps:
     """The same operations on torch tensors (dtype and device follow the first tensor input)."""
 
     name = "torch"

@@ -16,7 +16,7 @@ class ConfigError(ValueError):
     """A config file or value that cannot be used; the message names the key and the fix."""
 
 
-class Field(object):
+class Field:
     """One config key: its type, default, bounds, allowed choices and a one-line meaning."""
 
     def __init__(self, kind, default, help, low=None, high=None, choices=None, length=None):

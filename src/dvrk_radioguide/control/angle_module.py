@@ -75,7 +75,7 @@ def _finite(name, value):
         raise AngleModuleError("%s must be finite (found NaN or inf)" % name)
 
 
-class AngleModule(object):
+class AngleModule:
     """Batched fit of the source position and activity to probe histories.
 
     ``probe_params`` are the believed model parameters (``ProbeParams``); ``noise`` the

@@ -35,7 +35,7 @@ def _mask(mask, n, device):
     return mask
 
 
-class ObservationBuilder(object):
+class ObservationBuilder:
     """Builds ``Observation``s for N arms from measured joints (N, 6) and raw CPS (N,).
 
     ``kinematics`` is a ``BatchedPsmKinematics`` (its dtype and device are used throughout),
@@ -109,7 +109,7 @@ class ObservationBuilder(object):
         return self._last
 
 
-class ProbeHistory(object):
+class ProbeHistory:
     """The last ``capacity`` (tip, axis, raw CPS) samples of N arms, a ring buffer per arm.
 
     ``tip`` (N, H, 3) m, ``axis`` (N, H, 3), ``cps`` (N, H), ``valid`` (N, H) bool (a slot holds

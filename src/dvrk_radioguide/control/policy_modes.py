@@ -76,7 +76,7 @@ class PolicyController(PhaseOneController):
 
     def __init__(self, n, kinematics, probe_params, noise, config, policy=None, obs_config=None):
         section = config[self.mode]
-        super(PolicyController, self).__init__(n, kinematics, probe_params, noise, config,
+        super().__init__(n, kinematics, probe_params, noise, config,
                                                section["history_capacity"], config["scanner"]["max_rounds"])
         self.section = section
         if policy is None and obs_config is None:
@@ -111,7 +111,7 @@ class PolicyController(PhaseOneController):
     def reset(self, obs, mask=None):
         mask = self._mask(mask)
         if self.use_scan:
-            super(PolicyController, self).reset(obs, mask)
+            super().reset(obs, mask)
         else:
             self.done &= ~mask
             self.localized &= ~mask

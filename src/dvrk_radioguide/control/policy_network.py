@@ -44,7 +44,7 @@ class ActorCritic(nn.Module):
     """Gaussian policy over pre-squash actions u (state-independent log std) and a value head."""
 
     def __init__(self, obs_size, act_size=6, hidden=(64, 64), log_std_init=-0.5):
-        super(ActorCritic, self).__init__()
+        super().__init__()
         hidden = [int(h) for h in hidden]
         self.obs_size, self.act_size = int(obs_size), int(act_size)
         self.actor = _mlp([self.obs_size] + hidden, self.act_size, 0.01)
@@ -62,7 +62,7 @@ class ActorCritic(nn.Module):
         return torch.distributions.Normal(mu, self.log_std.exp().expand_as(mu))
 
 
-class Policy(object):
+class Policy:
     """A loaded (or freshly made) policy: the network plus the metadata it was trained with."""
 
     def __init__(self, model, meta):

@@ -63,7 +63,7 @@ def signal_feature(cps, params, activity):
     return torch.log10(frac) / 4.0 + 1.0
 
 
-class PolicyObservation(object):
+class PolicyObservation:
     """Builds the policy's observation for N arms, keeping the last k readings and tips.
 
     ``update(obs)`` takes in one control cycle's observation (every cycle, Phase I included, so

@@ -55,7 +55,7 @@ def load_safety_config(path=None):
 Verdict = collections.namedtuple("Verdict", "status reason")
 
 
-class SafetyEnvelope(object):
+class SafetyEnvelope:
     """Joint limits with a margin, per-cycle step limits, tip speed and a Cartesian box."""
 
     def __init__(self, kinematics, section=None, control_period_s=0.1):
@@ -204,7 +204,7 @@ STATUS_OK, STATUS_CLIPPED, STATUS_REFUSED = 0, 1, 2
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_CLIPPED: "clipped", STATUS_REFUSED: "refused"}
 
 
-class BatchedSafetyEnvelope(object):
+class BatchedSafetyEnvelope:
     """``SafetyEnvelope``'s rules for N arms at once, in torch (the controllers' side).
 
     ``filter(q_current, q_command, q_hold)`` returns ``(q_out, status)``: a refused arm gets

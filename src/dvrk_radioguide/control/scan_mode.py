@@ -126,7 +126,7 @@ class ScanController(PhaseOneController):
         scan = config["scan"]
         g2 = config["scanner"]["grid_size"] ** 2
         rounds = scan["max_steps"] // (g2 + 1) + 1
-        super(ScanController, self).__init__(n, kinematics, probe_params, noise, config,
+        super().__init__(n, kinematics, probe_params, noise, config,
                                              scan["history_capacity"], rounds)
         self.max_steps = scan["max_steps"]
         self.warm_start = scan["warm_start"]

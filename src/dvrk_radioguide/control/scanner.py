@@ -151,7 +151,7 @@ def rot_y(angle):
     return torch.stack([c, z, s, z, o, z, -s, z, c], -1).reshape(angle.shape + (3, 3))
 
 
-class Scanner(object):
+class Scanner:
     """Adaptive grid scanning for N arms; each arm has its own round, alpha, grid index and centre.
 
     Use ``act(obs)`` for Phase I on its own (the paper's rule decides when it ends), or

@@ -30,7 +30,7 @@ STOP_RULE_SCHEMA = {
 }
 
 
-class StopRule(object):
+class StopRule:
     """``decide(estimate, cps_level) -> (N,) bool`` with the thresholds of section ``stop_rule``."""
 
     def __init__(self, probe_params, config):

@@ -45,7 +45,7 @@ def gae(rewards, values, dones, valid, last_values, gamma, lam):
     return adv, adv + values
 
 
-class PPOTrainer(object):
+class PPOTrainer:
     """Rollouts on ``env`` with ``policy.model`` (an ``ActorCritic``), then PPO updates."""
 
     def __init__(self, env, policy, config, seed=0):

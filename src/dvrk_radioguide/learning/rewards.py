@@ -35,7 +35,7 @@ class RewardError(ValueError):
     """An unknown reward variant or unusable input."""
 
 
-class Reward(object):
+class Reward:
     """``reward(distance_mm, cps, cps_prev, step_norm, fault, contact_cps)`` -> (r, success), batched."""
 
     def __init__(self, name, config):

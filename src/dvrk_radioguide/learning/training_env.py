@@ -56,7 +56,7 @@ def load_policy_config(path=None):
     return load_config(path, policy_schemas())
 
 
-class TrainingEnv(object):
+class TrainingEnv:
     """N arms of hybrid episodes for PPO (see the module docstring)."""
 
     def __init__(self, n, reward="composite", seed=0, policy_config=None, controller_cfg=None, setup=None,

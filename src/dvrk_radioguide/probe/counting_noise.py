@@ -23,7 +23,7 @@ class NoiseModelError(ValueError):
     """A noise model or an input it cannot use."""
 
 
-class NoiseModel(object):
+class NoiseModel:
     """A probe reading's noise; ``sample(rate, generator)`` returns ``(cps, counts)``."""
 
     def __init__(self, kind, dwell_s=0.1, sigma_abs=0.01, sigma_rel=0.02):

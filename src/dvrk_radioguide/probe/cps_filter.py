@@ -24,7 +24,7 @@ class CpsFilterError(ValueError):
     """A filter set-up or a reading the filter cannot use."""
 
 
-class MeasurementVariance(object):
+class MeasurementVariance:
     """R as a function of the current rate estimate (array-agnostic), or a constant."""
 
     def __init__(self, noise=None, fixed=None, rate_floor=1.0):
@@ -81,7 +81,7 @@ def _check_q(q):
     return float(q)
 
 
-class CpsKalmanFilter(object):
+class CpsKalmanFilter:
     """One CPS stream smoothed by filterpy's KalmanFilter (1-D random walk)."""
 
     def __init__(self, q, measurement_variance, x0=None):
@@ -145,7 +145,7 @@ def _finite_float(value, name):
     return value
 
 
-class BatchedCpsKalman(object):
+class BatchedCpsKalman:
     """N independent CPS streams, the arithmetic of ``CpsKalmanFilter`` on numpy or torch (N,).
 
     The arrays' kind (numpy, or torch with its dtype and device) comes from ``like`` or, failing

@@ -32,7 +32,7 @@ class CalibrationError(ValueError):
         self.path, self.line, self.column, self.problem = path, line, column, problem
 
 
-class CalibrationData(object):
+class CalibrationData:
     """Calibration positions and mean readings, arrays of equal length (mm, mm, cps)."""
 
     def __init__(self, distance_mm, lateral_mm, cps):
@@ -135,7 +135,7 @@ def make_synthetic_calibration(params=None, rng=None, samples_per_point=10, nois
     return CalibrationData(heights, laterals, samples.mean(axis=1))
 
 
-class FitResult(object):
+class FitResult:
     """A fitted ProbeParams with the fit's quality on the data it was fitted to."""
 
     def __init__(self, params, fitted, predicted, measured, success, message, stderr):

@@ -43,7 +43,7 @@ class ProbeModelError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class ProbeParams(object):
+class ProbeParams:
     """Parameters of the Corrected Solid Angle Model (lengths in mm, rates in cps).
 
     l_mm, c1, c2: the paper's fit to its Co-57 calibration (26.5 mm, 173.78, 0.29).

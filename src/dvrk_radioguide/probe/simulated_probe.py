@@ -10,7 +10,7 @@ from .counting_noise import NoiseModel
 from .probe_model import ProbeParams, expected_cps
 
 
-class SimulatedProbe(object):
+class SimulatedProbe:
     """``read(jaw_pose, target) -> (cps, counts, expected)`` with seeded counting noise."""
 
     def __init__(self, probe_transform, params=None, noise=None, seed=0):

@@ -43,7 +43,7 @@ def _rotation_log(rot):
     return vee * scale.unsqueeze(-1)
 
 
-class BatchedPsmKinematics(object):
+class BatchedPsmKinematics:
     """Jaw-tip and probe-tip kinematics for batches of joint vectors (N, 6).
 
     ``probe_transform`` is the (4, 4) probe-tip pose in the jaw-tip frame (identity if None).

@@ -88,7 +88,7 @@ def interpolate_setpoints(q_from, q_to, n):
     return q_from[None] + (q_to - q_from)[None] * fractions
 
 
-class ServoJointModel(object):
+class ServoJointModel:
     """Batched servo tracking of the six PSM joints; see the module docstring."""
 
     def __init__(self, bandwidth_hz=DEFAULT_BANDWIDTH_HZ, latency_s=DEFAULT_LATENCY_S, dt=DEFAULT_DT,
@@ -213,7 +213,7 @@ class ServoJointModel(object):
         return self._fault_joints
 
 
-class MoveJpTrajectory(object):
+class MoveJpTrajectory:
     """A time-synchronised trapezoidal ``move_jp`` from ``q_start`` to ``q_goal`` for one arm.
 
     ``q_goal`` is clipped to ``lower``/``upper`` (the dVRK clamps silently). Each joint uses its

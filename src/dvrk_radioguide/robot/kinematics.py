@@ -93,7 +93,7 @@ def _jnt_array(values):
     return out
 
 
-class _ChainSolver(object):
+class _ChainSolver:
     """FK and limit-respecting position IK for one KDL chain."""
 
     def __init__(self, chain, lower, upper):
@@ -175,7 +175,7 @@ class _ChainSolver(object):
             % (np.round(target[:3, 3], 6).tolist(), best[0], best[1], POS_TOL, ROT_TOL))
 
 
-class PsmKinematics(object):
+class PsmKinematics:
     """KDL forward and inverse kinematics of the jaw tip and of the gamma-probe tip.
 
     The probe-tip frame is ``probe_xyz`` (m) / ``probe_rpy`` (rad) in the jaw-tip frame: its

@@ -16,7 +16,7 @@ PUBLISHING_STATES = (ENABLED, PAUSED, FAULT)
 GOAL_REACHED = "goal_reached"
 
 
-class MockPsm(object):
+class MockPsm:
     """One simulated PSM. Every input returns the events (operating_state, warning, ...) it causes."""
 
     def __init__(self, arm, joint_model, initial_jp, now, jaw=0.0):

@@ -80,7 +80,7 @@ def _clock(now):
     return float(now)
 
 
-class PsmStateMachine(object):
+class PsmStateMachine:
     """Operating state, ``is_homed`` and ``is_busy`` of one arm; see the module docstring."""
 
     def __init__(self, arm_name="PSM1"):

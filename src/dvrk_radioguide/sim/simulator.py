@@ -86,7 +86,7 @@ def default_kinematics(dtype=torch.float64, device="cpu"):
                                                 device=resolve_device(device))
 
 
-class BatchedSimulator(object):
+class BatchedSimulator:
     """N environments: ``reset(mask) -> (q, cps)``, ``step(q_setpoint) -> (q, cps, info)``.
 
     ``target_sampler(k)`` returns k new source positions (k, 3) in metres (``episodes`` makes
