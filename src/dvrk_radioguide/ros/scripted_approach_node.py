@@ -15,7 +15,6 @@ import rospy
 from ..probe.cps_filter import CpsKalmanFilter
 from ..probe.counting_noise import NoiseModel
 from ..robot.kinematics import IKError, PsmKinematics
-from ..robot import psm_model
 from .arm_client import ArmClient, StaleData
 from .probe_sim_node import READING_TOPIC, parse_target
 from dvrk_radioguide.msg import ProbeReading
@@ -65,7 +64,6 @@ class ScriptedApproach(object):
             np.round(tip * 1e3, 1).tolist(), np.round(self.target * 1e3, 1).tolist(),
             1e3 * np.linalg.norm(self.target - tip)))
         step, setpoint = 0, q.copy()
-        decide = rospy.Rate(self.rate)
         ticks = max(int(round(self.servo_rate / self.rate)), 1)
         servo = rospy.Rate(self.servo_rate)
         while not rospy.is_shutdown():
