@@ -301,3 +301,56 @@ def test_jacobian_matches_finite_differences(kin):
         assert np.allclose((ahead[:3, 3] - behind[:3, 3]) / (2 * step), jac[:3, i], atol=1e-7)
         omega = Rotation.from_matrix(ahead[:3, :3].dot(behind[:3, :3].T)).as_rotvec() / (2 * step)
         assert np.allclose(omega, jac[3:, i], atol=1e-7)
+
+
+# -- instruments --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("q, position, quat", REFERENCE_POSES)
+def test_kdl_of_the_console_instrument_matches_the_console(q, position, quat):
+    """The KDL chain built for the instrument the dVRK's console ran reproduces its measured_cp."""
+    pose = PsmKinematics(instrument=LND).fk_jaw(q)
+    assert np.abs(pose[:3, 3] - position).max() < 2e-6
+    got = Rotation.from_matrix(pose[:3, :3]).as_quat()
+    if np.dot(got, quat) < 0:
+        got = -got
+    assert np.abs(got - quat).max() < 2e-5
+
+
+@pytest.mark.parametrize("instrument", sorted(psm_model.INSTRUMENTS))
+def test_every_instrument_kdl_equals_dh_and_its_shaft(instrument):
+    kin = PsmKinematics(instrument=instrument)
+    q = random_q(np.random.default_rng(7), 10)
+    for row in q:
+        assert np.abs(kin.fk_jaw(row) - dh_kinematics.fk_dh(row, instrument)).max() < 1e-9
+    # At home the jaw tip lies on the shaft axis: insertion + roll d - 0.4318 + the wrist-yaw a.
+    roll_d, wrist_a = psm_model.INSTRUMENTS[instrument]
+    home = kin.fk_jaw(psm_model.HOME_JP)
+    assert abs(home[2, 3] + (0.12 + roll_d - 0.4318 + wrist_a)) < 1e-9
+
+
+def test_instrument_values_follow_the_generation():
+    """S/Si instruments (42xxxx) have the 0.4670 m shaft, Classic ones (40xxxx) 0.4162 m; the
+    wrist-yaw a belongs to the jaw type, not to the generation."""
+    for name, (roll_d, wrist_a) in psm_model.INSTRUMENTS.items():
+        kind, model = name.split(":")
+        assert roll_d == (0.4670 if model.startswith("42") else 0.4162), name
+        assert wrist_a == {"PROGRASP_FORCEPS": 0.0107, "LARGE_NEEDLE_DRIVER": 0.0091}[kind], name
+
+
+def test_unknown_instrument_names_the_known_ones():
+    with pytest.raises(ValueError, match="PROGRASP_FORCEPS:420093.*set_tool_type"):
+        PsmKinematics(instrument="PROGRASP_FORCEPS")
+
+
+def test_batched_kinematics_follow_the_instrument():
+    import torch
+
+    from dvrk_radioguide.robot.batched_kinematics import BatchedPsmKinematics
+
+    kdl = PsmKinematics(instrument="PROGRASP_FORCEPS:400093")
+    batched = BatchedPsmKinematics.from_kinematics(kdl)
+    assert batched.instrument == "PROGRASP_FORCEPS:400093"
+    q = random_q(np.random.default_rng(3), 5)
+    got = batched.probe_pose(torch.as_tensor(q)).numpy()
+    for row, pose in zip(q, got):
+        assert np.abs(pose - kdl.probe_pose(row)).max() < 1e-9

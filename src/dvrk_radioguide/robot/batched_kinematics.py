@@ -87,10 +87,9 @@ class BatchedPsmKinematics:
         self.upper = torch.as_tensor(psm_model.JOINT_UPPER, dtype=dtype, device=self.device)
 
     @classmethod
-    def from_kinematics(cls, psm_kinematics, instrument=psm_model.DEFAULT_INSTRUMENT,
-                        dtype=torch.float64, device="cpu"):
-        """Same probe transform as a ``PsmKinematics`` (whose URDF is the ProGrasp chain)."""
-        return cls(instrument, psm_kinematics.probe_transform, dtype=dtype, device=device)
+    def from_kinematics(cls, psm_kinematics, dtype=torch.float64, device="cpu"):
+        """The same instrument and probe transform as a ``PsmKinematics``."""
+        return cls(psm_kinematics.instrument, psm_kinematics.probe_transform, dtype=dtype, device=device)
 
     @property
     def probe_transform(self):

@@ -179,12 +179,19 @@ class PsmKinematics:
     """KDL forward and inverse kinematics of the jaw tip and of the gamma-probe tip.
 
     The probe-tip frame is ``probe_xyz`` (m) / ``probe_rpy`` (rad) in the jaw-tip frame: its
-    origin is the probe tip and its +z axis the probe's viewing axis.
+    origin is the probe tip and its +z axis the probe's viewing axis. The chain is the shipped
+    URDF for the default instrument (the ProGrasp 420093), the URDF generated from
+    ``psm_model.dh_table(instrument)`` for another one, or the URDF at ``urdf_path``.
     """
 
-    def __init__(self, urdf_path=None, probe_xyz=DEFAULT_PROBE_XYZ, probe_rpy=DEFAULT_PROBE_RPY):
+    def __init__(self, urdf_path=None, probe_xyz=DEFAULT_PROBE_XYZ, probe_rpy=DEFAULT_PROBE_RPY,
+                 instrument=psm_model.DEFAULT_INSTRUMENT):
+        self.instrument = psm_model.check_instrument(instrument)
         if urdf_path is None:
-            urdf_path = paths.package_file(*URDF_FILE)
+            if self.instrument == psm_model.DEFAULT_INSTRUMENT:
+                urdf_path = paths.package_file(*URDF_FILE)
+            else:
+                urdf_path = urdf_kdl.psm_urdf_xml(self.instrument, DEFAULT_PROBE_XYZ, DEFAULT_PROBE_RPY)
         chain, names, lower, upper = urdf_kdl.chain_from_urdf(urdf_path, BASE_LINK, JAW_TIP_LINK)
         if tuple(names) != psm_model.JOINT_NAMES:
             raise urdf_kdl.UrdfChainError("URDF %s: chain %s -> %s has joints %s, expected %s"
@@ -204,12 +211,12 @@ class PsmKinematics:
         self._probe_solver = _ChainSolver(probe_chain, lower, upper)
 
     @classmethod
-    def from_config(cls, path=None):
+    def from_config(cls, path=None, instrument=psm_model.DEFAULT_INSTRUMENT, urdf_path=None):
         """Build from ``config/kinematics.yaml`` (or ``path``), section ``probe``."""
         if path is None:
             path = paths.config_file(CONFIG_NAME)
         probe = config.load_config(path, {"probe": PROBE_SCHEMA})["probe"]
-        return cls(probe_xyz=probe["xyz"], probe_rpy=probe["rpy"])
+        return cls(urdf_path, probe_xyz=probe["xyz"], probe_rpy=probe["rpy"], instrument=instrument)
 
     @property
     def probe_transform(self):

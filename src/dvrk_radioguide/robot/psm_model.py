@@ -34,11 +34,19 @@ JAW_LOWER, JAW_UPPER = -0.349066, 1.39626
 #: Where ``home`` takes the arm.
 HOME_JP = np.array([0.0, 0.0, 0.12, 0.0, 0.0, 0.0])
 
-# Instrument-dependent DH values: (roll d in m, wrist-yaw a in m).
+#: The instruments a drop-in probe can be held in, by the dVRK's tool name (``NAME:model``, as
+#: the console's ``set_tool_type`` takes it), and their instrument-dependent DH values:
+#: (roll d in m, wrist-yaw a in m). From the dVRK's own tool definitions,
+#: sawIntuitiveResearchKit ``share/tool/<NAME>_<model>.json`` (dVRK 2.2 and 2.3; the geared
+#: revisions of 420093 and 420006 share the DH of the others and differ only in coupling). The
+#: S/Si instruments (42xxxx) have the longer shaft (0.4670 m), the Classic ones (40xxxx) 0.4162 m.
 INSTRUMENTS = {
     "PROGRASP_FORCEPS:420093": (0.4670, 0.0107),
+    "PROGRASP_FORCEPS:400093": (0.4162, 0.0107),
+    "LARGE_NEEDLE_DRIVER:420006": (0.4670, 0.0091),
     "LARGE_NEEDLE_DRIVER:400006": (0.4162, 0.0091),
 }
+#: The paper's instrument.
 DEFAULT_INSTRUMENT = "PROGRASP_FORCEPS:420093"
 
 #: Applied after the DH chain to get the jaw-tip frame.
@@ -66,18 +74,22 @@ SERVO_TRACKING_TOLERANCE = np.array(
 PUBLISH_RATE_HZ = 100.0
 
 
+def check_instrument(name):
+    """The instrument's name as ``INSTRUMENTS`` knows it, or ``ValueError`` naming the known ones."""
+    text = str(name).strip()
+    if text not in INSTRUMENTS:
+        raise ValueError("unknown instrument %r; known: %s (the dVRK's tool names, as the console's "
+                         "set_tool_type takes them)" % (name, ", ".join(sorted(INSTRUMENTS))))
+    return text
+
+
 def dh_table(instrument=DEFAULT_INSTRUMENT):
     """Modified-DH rows ``(type, alpha, a, d, offset)`` for the six PSM joints.
 
     Craig's convention: ``T_i = RotX(alpha) TransX(a) RotZ(theta) TransZ(d)``; for a revolute
     joint ``theta = q + offset`` and ``d`` is fixed, for the prismatic joint ``d = q + offset``.
     """
-    try:
-        roll_d, wrist_a = INSTRUMENTS[instrument]
-    except KeyError:
-        raise ValueError(
-            "unknown instrument %r; known: %s" % (instrument, ", ".join(sorted(INSTRUMENTS)))
-        )
+    roll_d, wrist_a = INSTRUMENTS[check_instrument(instrument)]
     half_pi = math.pi / 2.0
     return (
         (REVOLUTE, half_pi, 0.0, 0.0, half_pi),
