@@ -10,6 +10,7 @@ from dvrk_radioguide.probe.counting_noise import NoiseModel
 from dvrk_radioguide.probe.probe_fit import (
     CalibrationError,
     calibration_geometry,
+    fit_probe_counts,
     fit_probe_model,
     make_synthetic_calibration,
     paper_protocol_positions,
@@ -155,3 +156,46 @@ def test_script_reports_a_malformed_file_and_exits_2(tmp_path):
     assert "Traceback" not in proc.stderr
     proc = _run_script(str(tmp_path / "missing.csv"))
     assert proc.returncode == 2 and "cannot read" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# -- maximum-likelihood fit of raw counts (the robot's calibration) ---------------------------
+
+def _count_data(params, rng, target_counts=400, heights=None, laterals=None):
+    """Counts at the paper's positions, each read long enough to expect ``target_counts``."""
+    h, x = paper_protocol_positions() if heights is None else (heights, laterals)
+    d, alpha = calibration_geometry(h, x)
+    rate = expected_cps_dist_angle(d, alpha, params)
+    dwell = np.clip(target_counts / rate, 1.0, 600.0)
+    return d, alpha, rng.poisson(rate * dwell).astype(float), dwell
+
+
+def test_count_fit_of_noise_free_counts_is_exact():
+    truth = ProbeParams(l_mm=22.0, c1=150.0, c2=0.4, r_mm=4.0)
+    h, x = paper_protocol_positions()
+    d, alpha = calibration_geometry(h, x)
+    dwell = np.full(len(d), 10.0)
+    counts = expected_cps_dist_angle(d, alpha, truth) * dwell  # the expected counts themselves
+    result = fit_probe_counts(d, alpha, counts, dwell, initial=ProbeParams(r_mm=5.0), fit_r=True)
+    for name in ("l_mm", "c1", "c2", "r_mm"):
+        assert getattr(result.params, name) == pytest.approx(getattr(truth, name), rel=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_count_fit_recovers_parameters_within_its_counting_statistics(seed):
+    """With ~400 counts per position each rate is known to ~5 %: the fitted parameters lie
+    within four of the fit's own standard errors of the truth, and those errors are small."""
+    truth = ProbeParams(l_mm=24.0, c1=190.0, c2=0.35, r_mm=5.0)
+    d, alpha, counts, dwell = _count_data(truth, np.random.default_rng(seed))
+    result = fit_probe_counts(d, alpha, counts, dwell, initial=ProbeParams(), fit_r=False)
+    assert result.success
+    for name in ("l_mm", "c1", "c2"):
+        err = result.stderr[name]
+        assert err < 0.1 * getattr(truth, name)
+        assert abs(getattr(result.params, name) - getattr(truth, name)) < 4.0 * err, (name, result.summary())
+
+
+def test_count_fit_refuses_bad_input():
+    with pytest.raises(ValueError, match="dwell"):
+        fit_probe_counts([5.0] * 5, [0.0] * 5, [1.0] * 5, [0.0] * 5)
+    with pytest.raises(ValueError, match="more than 3 positions"):
+        fit_probe_counts([5.0] * 3, [0.0] * 3, [1.0] * 3, [1.0] * 3)

@@ -193,6 +193,57 @@ def fit_probe_model(data, initial=None, fit_r=False):
     return FitResult(params, names, model(solution.x), measured, bool(solution.success), solution.message, stderr)
 
 
+def fit_probe_counts(d_mm, alpha_rad, counts, dwell_s, initial=None, fit_r=False):
+    """Maximum-likelihood fit of l, C1, C2 (and r) to raw counts: the robot's calibration.
+
+    Position i was read for ``dwell_s[i]`` seconds and gave ``counts[i]`` counts, Poisson with
+    mean dwell_i * rate(d_i, alpha_i). Least squares on the Poisson deviance residuals
+    sign(k - m) sqrt(2 (k log(k / m) - (k - m))) minimises the exact negative log-likelihood, so
+    positions with few counts weigh what their counting statistics allow (a least-squares fit of
+    rates would weigh them like the bright ones). Returns a ``FitResult`` whose ``measured`` and
+    ``predicted`` are rates (cps) and whose ``stderr`` comes from the Fisher information.
+    """
+    initial = ProbeParams() if initial is None else initial
+    d_mm, alpha = np.asarray(d_mm, dtype=float), np.asarray(alpha_rad, dtype=float)
+    counts, dwell = np.asarray(counts, dtype=float), np.asarray(dwell_s, dtype=float)
+    if not (d_mm.shape == alpha.shape == counts.shape == dwell.shape) or counts.ndim != 1:
+        raise ValueError("fit_probe_counts: d_mm, alpha_rad, counts and dwell_s must be 1-D and of equal length")
+    if np.any(counts < 0) or np.any(dwell <= 0) or not np.all(np.isfinite(np.concatenate([d_mm, alpha, counts, dwell]))):
+        raise ValueError("fit_probe_counts: counts must be >= 0 and dwell times > 0, all finite")
+    names = ["l_mm", "c1", "c2"] + (["r_mm"] if fit_r else [])
+    if len(counts) <= len(names):
+        raise ValueError("fitting %d parameters needs more than %d positions, got %d"
+                         % (len(names), len(names), len(counts)))
+    start = np.array([getattr(initial, n) for n in names], dtype=float)
+    start[names.index("c2")] = max(start[names.index("c2")], 1e-6)
+
+    def rate(logp):
+        p = initial.replace(**dict(zip(names, np.exp(logp).tolist())))
+        return expected_cps_dist_angle(d_mm, alpha, p, validate=False)
+
+    def deviance_residuals(logp):
+        mean = np.maximum(dwell * rate(logp), 1e-300)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            term = np.where(counts > 0, counts * np.log(counts / mean), 0.0) - (counts - mean)
+        return np.sign(counts - mean) * np.sqrt(np.maximum(2.0 * term, 0.0))
+
+    solution = least_squares(deviance_residuals, np.log(start), method="trf", x_scale="jac")
+    values = np.exp(solution.x)
+    params = initial.replace(**dict(zip(names, values.tolist())))
+    predicted = rate(solution.x)
+    # Fisher information of the log-parameters: sum_i dwell_i (d rate_i / d theta)^2 / rate_i.
+    step = 1e-6
+    grads = np.stack([(rate(solution.x + step * e) - rate(solution.x - step * e)) / (2 * step)
+                      for e in np.eye(len(names))], axis=1)
+    info = (grads * (dwell / np.maximum(predicted, 1e-300))[:, None]).T @ grads
+    try:
+        stderr = values * np.sqrt(np.clip(np.diag(np.linalg.inv(info)), 0.0, None))
+    except np.linalg.LinAlgError:
+        stderr = np.full(len(names), np.nan)
+    return FitResult(params, names, predicted, counts / dwell, bool(solution.success), solution.message,
+                     dict(zip(names, stderr.tolist())))
+
+
 def _standard_errors(solution, values, names, n):
     """Standard errors from J^T J (in the log-parameters, mapped back by the chain rule)."""
     dof = n - len(names)
