@@ -19,17 +19,19 @@ APT_PACKAGES := python3-rospy python3-rostest python3-roslaunch python3-rosmaste
   python3-pykdl python3-sensor-msgs python3-geometry-msgs python3-std-msgs ros-std-msgs \
   python3-visualization-msgs python3-rosbag python3-genpy catkin librostest-dev python3-venv \
   python3-catkin-pkg python3-rospkg ros-message-generation ros-message-runtime \
-  ros-sensor-msgs ros-geometry-msgs ros-visualization-msgs python3-rosgraph-msgs libstd-msgs-dev cmake g++
+  ros-sensor-msgs ros-geometry-msgs ros-visualization-msgs python3-rosgraph-msgs libstd-msgs-dev cmake g++ \
+  nftables iproute2
 
 # Everything that is the package, linked one by one into the workspace (not the checkout as a
 # whole: the workspace lives inside it, and rosrun would then find every script twice).
 PKG_ITEMS := package.xml CMakeLists.txt setup.py src scripts launch config urdf msg test env-hooks docs policies
 
-.PHONY: help setup apt venv workspace test pytest rostest demo bench clean
+.PHONY: help setup apt venv workspace test pytest rostest net-test demo bench clean
 
 help:
 	@echo "make demo    run the hybrid localisation against the mock PSM (ARGS='...' for roslaunch)"
 	@echo "make test    run every test"
+	@echo "make net-test  the robot network in namespaces, with and without the firewall (root)"
 	@echo "make setup   only install and build (apt, venv, catkin workspace)"
 
 setup: workspace
@@ -73,6 +75,12 @@ pytest: workspace
 
 rostest: workspace
 	@source $(SETUP) && python3 $(ROOT)/test/run_rostests.py
+
+# The two-computer set-up in network namespaces with and without docs/security.md's firewall
+# (test/net/run_net_test.sh). Needs root and `ip netns`; fails saying so otherwise. `make test`
+# runs it when it can and says in one line why not when it cannot.
+net-test: workspace
+	@bash $(ROOT)/test/net/run_net_test.sh
 
 # The localisation node on the mock PSM, headless with auto_confirm; prints the run's summary and
 # record folder and exits 0 only when the run localised the source (roslaunch's status does not
