@@ -24,6 +24,16 @@ ros_passed=$(echo "$ros_line" | grep -Eo '[0-9]+ passed' | grep -Eo '[0-9]+' || 
 ros_failed=$(echo "$ros_line" | grep -Eo '[0-9]+ failed' | grep -Eo '[0-9]+' || echo 1)
 if [ "$ros_status" != 0 ] && [ "${ros_failed:-0}" = 0 ]; then ros_failed=1; fi
 
+# --- network test (test/net/run_net_test.sh, docs/security.md), counted with the rostests. It
+# needs root and `ip netns`: where it cannot run, one line says why and it is skipped.
+if net_why=$(bash test/net/run_net_test.sh --can-run 2>&1); then
+  bash test/net/run_net_test.sh 2>&1 | tee build/test_results/net_test.log
+  if [ "${PIPESTATUS[0]}" = 0 ]; then ros_passed=$(( ${ros_passed:-0} + 1 )); else ros_failed=$(( ${ros_failed:-0} + 1 )); ros_status=1; fi
+else
+  echo "net-test skipped: $net_why"
+fi
+# --- end of the network test
+
 echo "make test took $(( $(date +%s) - start )) s"
 echo "total: $(( ${py_passed:-0} + ${ros_passed:-0} )) passed, $(( ${py_failed:-0} + ${ros_failed:-0} )) failed"
 [ "$py_status" = 0 ] && [ "$ros_status" = 0 ]
