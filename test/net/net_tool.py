@@ -228,7 +228,7 @@ def cmd_summary(args):
         v = summary.get(key)
         if not v:
             return "none"
-        return "%.1f mm" % (1e3 * sum((a - t) ** 2 for a, t in zip(v, args.target)) ** 0.5)
+        return "%.2f mm" % (1e3 * sum((a - t) ** 2 for a, t in zip(v, args.target)) ** 0.5)
 
     print("  node: outcome '%s'%s, %d steps (phase I %d, phase II %d), from the source: probe tip %s, "
           "estimate %s; %.1f s wall"
