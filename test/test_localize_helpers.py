@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 
 from dvrk_radioguide.robot import psm_model
-from dvrk_radioguide.run.localize_tools import (LocalizeError, check_servo_jump, cone_segments, estimate_geometry,
-                                            heat_colour, next_reading_time, retract_pose, servo_schedule, servo_setpoints,
-                                            ticks_per_decision)
+from dvrk_radioguide.run.geometry import estimate_geometry, retract_pose
+from dvrk_radioguide.run.markers import cone_segments, heat_colour
+from dvrk_radioguide.run.outcomes import LocalizeError
+from dvrk_radioguide.run.servo_stream import (check_servo_jump, next_reading_time, servo_schedule, servo_setpoints,
+                                              ticks_per_decision)
 from dvrk_radioguide.run.operator_console import (OperatorAbort, Prompter, format_step_line, format_summary,
                                               parse_answer, stdin_is_console)
 from dvrk_radioguide.run import run_record

@@ -11,8 +11,8 @@ import pytest
 from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.config import ConfigError
 from dvrk_radioguide.run.params import PARAMS, ParamError, read_params
-from dvrk_radioguide.run.localize_tools import (ARM_COMMAND_TOPICS, JointStateValidator, LocalizeError, arm_topic,
-                                            check_arm_name, watchdog)
+from dvrk_radioguide.robot.arm_namespace import ARM_COMMAND_TOPICS, ArmNameError, arm_topic, check_arm_name
+from dvrk_radioguide.run.watchdog import JointStateValidator, watchdog
 from dvrk_radioguide.run.operator_console import read_line
 from dvrk_radioguide.run.run_record import ABORT_KINDS, RunRecordError, make_summary, validate_summary
 
@@ -131,7 +131,7 @@ def test_arm_names_accepted(name):
 
 @pytest.mark.parametrize("name", ["", "PSM1/x", "../PSM2", "1PSM", "PSM 1", "PSM1;rm", "~PSM1"])
 def test_arm_names_refused_with_the_fix(name):
-    with pytest.raises(LocalizeError, match="PSM1, PSM2 or PSM3"):
+    with pytest.raises(ArmNameError, match="PSM1, PSM2 or PSM3"):
         check_arm_name(name)
 
 
@@ -139,7 +139,7 @@ def test_every_command_topic_is_under_the_arm():
     for arm in ("PSM1", "PSM2", "PSM3"):
         for name in ARM_COMMAND_TOPICS:
             assert arm_topic(arm, name) == "/%s/%s" % (arm, name)
-    with pytest.raises(LocalizeError):
+    with pytest.raises(ArmNameError):
         arm_topic("PSM1", "../PSM2/servo_jp")
 
 

@@ -41,7 +41,7 @@ def test_nothing_emitted_breaks_the_envelope(offset, command):
 def test_a_compressed_stream_is_never_faster_than_the_envelope_allows(offset, command, late):
     """What the node streams: the filtered step, scheduled for a decision ``late`` s after the
     reading. Every tick's joint and tip speed stays within the per-cycle limits over a cycle."""
-    from dvrk_radioguide.run.localize_tools import servo_schedule, servo_setpoints
+    from dvrk_radioguide.run.servo_stream import servo_schedule, servo_setpoints
 
     q_current = np.clip(START + np.asarray(offset) * [1, 1, 0.1, 1, 1, 1], ENV.lower, ENV.upper)
     q_out, _ = ENV.filter(q_current, command)

@@ -14,7 +14,7 @@ on FAULT (or DISABLED during a move).
 
 Fail-closed pieces the localisation node relies on:
 
-- every ``measured_js`` sample is checked (``localize_tools.JointStateValidator``: finite, six
+- every ``measured_js`` sample is checked (``run.watchdog.JointStateValidator``: finite, six
   positions, the PSM's names, stamps not going backwards); a rejected one is counted with its
   reason and never becomes the latest; ``measured_cp`` samples must be finite;
 - ``commands=False`` (the node's ``~dry_run``) creates no command publisher at all: every
@@ -37,7 +37,8 @@ from std_msgs.msg import String
 from std_msgs.msg import Empty
 
 from ..robot import psm_model
-from ..run.localize_tools import JointStateValidator, arm_topic, check_arm_name
+from ..robot.arm_namespace import arm_topic, check_arm_name
+from ..run.watchdog import JointStateValidator
 from .crtk import OperatingState, StringStamped
 
 

@@ -50,9 +50,11 @@ from ..probe.counting_noise import NoiseModel
 from ..probe.cps_filter import BatchedCpsKalman
 from ..robot.kinematics import IKError, PsmKinematics
 from ..run.params import ParamError, read_params
-from ..run.localize_tools import (LocalizeError, check_servo_jump, cone_half_angle, cone_segments, estimate_geometry,
-                              heat_colour, next_reading_time, retract_pose, servo_schedule, servo_setpoints,
-                              ticks_per_decision, watchdog)
+from ..run.geometry import estimate_geometry, retract_pose
+from ..run.markers import cone_half_angle, cone_segments, heat_colour
+from ..run.outcomes import LocalizeError
+from ..run.servo_stream import check_servo_jump, next_reading_time, servo_schedule, servo_setpoints, ticks_per_decision
+from ..run.watchdog import REJECT_KINDS, watchdog
 from ..control.observation import ObservationBuilder
 from ..run.operator_console import OperatorAbort, Prompter, format_arm_state, format_step_line, format_summary
 from ..probe.probe_model import ProbeParams
@@ -437,8 +439,6 @@ class LocalizeNode(object):
             h = self.arm.health()
             kind = "stale_js"
             if h["js_consecutive"] > 0 and h["js_rejection"] is not None:
-                from ..run.localize_tools import REJECT_KINDS
-
                 kind = REJECT_KINDS[h["js_rejection"][0]]
             raise RunAborted("no valid joint state: %s" % exc, EXIT_ROBOT, kind)
         return q

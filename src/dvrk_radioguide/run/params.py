@@ -12,7 +12,7 @@ import difflib
 import math
 
 from ..config import ConfigError
-from .localize_tools import LocalizeError, check_arm_name
+from ..robot.arm_namespace import ArmNameError, check_arm_name
 
 
 class ParamError(ConfigError):
@@ -163,7 +163,7 @@ def read_params(private, use_sim_time=False, clock_step=0.005):
             out[name] = str(value).strip()
     try:
         out["arm"] = check_arm_name(out["arm"])
-    except LocalizeError as exc:
+    except ArmNameError as exc:
         raise ParamError("parameter %s" % exc)
     if out["noise"] not in ("", "paper", "poisson", "none"):
         _fail("noise", "%r is not paper, poisson or none" % out["noise"], "_noise:=poisson (honest for a real probe), "
