@@ -1,6 +1,7 @@
 """The robot node's fail-closed pieces, without ROS: measured_js validation, the watchdog run
-before every command, the arm-name and namespace rules, the private-parameter check (start-up
-errors, exit 2), the v2 run-record keys of an abort, and the interruptible console read."""
+before every command, the arm-name and namespace rules (the arm client's publishers under
+/<arm>/, the node's own ones private), the private-parameter check (start-up errors, exit 2),
+the v2 run-record keys of an abort, and the interruptible console read."""
 import ast
 import json
 import os
@@ -160,11 +161,21 @@ def test_arm_client_publishes_only_through_arm_topic():
 
 
 def test_localize_node_publishes_only_private_topics():
-    calls = list(_publisher_calls(os.path.join(SRC, "ros", "localize_node.py")))
-    assert calls
-    for call in calls:
-        first = call.args[0]
-        assert isinstance(first, ast.Constant) and first.value.startswith("~"), ast.dump(first)
+    # The ROS edge makes every publisher of its own through node_publishers (rospy.Publisher as
+    # ``make``): all of them private, the dry-run stream only in a dry run.
+    from dvrk_radioguide.ros.localize_node import node_publishers
+
+    for dry_run in (False, True):
+        made = []
+        pubs = node_publishers(lambda name, kind, **kw: made.append((name, kind, kw)) or name, dry_run)
+        names = [name for name, _, _ in made]
+        assert names and all(name.startswith("~") and ".." not in name for name in names), names
+        assert ("~dry_run/servo_jp" in names) == dry_run
+        assert set(pubs) == {name[1:] for name in names}
+        assert {"~status", "~cps_raw", "~cps_filtered", "~estimated_source", "~markers"} <= set(names)
+    made = []
+    node_publishers(lambda name, kind, **kw: made.append(name), True, names=("status",))
+    assert made == ["~status"]
 
 
 # -- start-up parameters --------------------------------------------------------------------------

@@ -38,24 +38,9 @@ from std_msgs.msg import Empty
 
 from ..robot import psm_model
 from ..robot.arm_namespace import arm_topic, check_arm_name
+from ..run.transport import CommandRefused, CommandsDisabled, StaleData  # noqa: F401 - this client raises them
 from ..run.watchdog import JointStateValidator
 from .crtk import OperatingState, StringStamped
-
-
-class StaleData(RuntimeError):
-    """A measurement is missing or older than the caller accepts."""
-
-
-class CommandsDisabled(RuntimeError):
-    """A command was asked of a client made with ``commands=False`` (a dry run): nothing was sent."""
-
-
-class CommandRefused(RuntimeError):
-    """The ``guard`` refused a setpoint: nothing was sent. ``reason`` says why."""
-
-    def __init__(self, reason):
-        super(CommandRefused, self).__init__(reason)
-        self.reason = reason
 
 
 def pose_to_matrix(pose):

@@ -1,10 +1,28 @@
-"""Marker geometry of the run's RViz display (numpy, no ROS): the probe's detection cone and the
-heat-map colours."""
+"""What the run shows in RViz, as plain data (no ROS): the ROS edge turns it into a MarkerArray.
+
+``RunMarkers`` keeps the tip path and the Phase I heat map of a run and gives, each step, the
+markers to show (``MarkerSpec``): the probe axis (arrow), the detection cone (atan(2r/l)), the
+tip path, the heat map (each Phase I reading 15 mm out along the axis it was read on, blue to
+red) and the estimated source. Positions in metres in the arm's base frame.
+"""
+import collections
 import math
 
 import numpy as np
 
 from .outcomes import finite_vector
+
+ARROW, LINE_LIST, LINE_STRIP, SPHERE_LIST, SPHERE = "arrow", "line_list", "line_strip", "sphere_list", "sphere"
+
+#: One marker: ``kind`` one of the shapes above, ``rgba`` and ``scale`` 4- and 3-tuples,
+#: ``points`` a list of (x, y, z) (may be empty), ``colors`` one rgba per point or None,
+#: ``position`` (x, y, z) of a single shape or None.
+MarkerSpec = collections.namedtuple("MarkerSpec", "id ns kind rgba scale points colors position")
+
+#: The markers whose points only grow during a run (an edge may convert just the new ones).
+GROWING = ("tip_path", "phase1_heat_map")
+#: The heat map's points lie this far out along the probe axis from the tip they were read at (m).
+HEAT_OFFSET_M = 0.015
 
 
 def cone_half_angle(probe_params):
@@ -40,3 +58,42 @@ def heat_colour(value, low, high):
             w = (x - x0) / (x1 - x0)
             return tuple(float(a + w * (b - a)) for a, b in zip(c0, c1))
     return stops[-1][1]
+
+
+class RunMarkers:
+    """The tip path and the Phase I heat map of one run, and the markers of each step."""
+
+    def __init__(self, cone_half_angle_rad):
+        self.cone_half_angle = float(cone_half_angle_rad)
+        self.path = []          # (x, y, z) of the probe tip at every logged step
+        self.heat_points = []   # (x, y, z) of each Phase I reading, out along its axis
+        self.heat_values = []   # its raw CPS
+
+    def add_step(self, tip, axis, cps_raw, scan):
+        """One logged step: ``tip``, ``axis`` (3,) arrays; ``scan``: a Phase I step (heat map)."""
+        self.path.append(tuple(tip.tolist()))
+        if scan:
+            self.heat_points.append(tuple((tip + HEAT_OFFSET_M * axis).tolist()))
+            self.heat_values.append(cps_raw)
+
+    def markers(self, tip, axis, source=None):
+        """The markers to show now, for the probe at ``tip``/``axis`` and the estimate ``source``."""
+        tip = np.asarray(tip, dtype=float)
+        axis = np.asarray(axis, dtype=float)
+        out = [MarkerSpec(0, "probe_axis", ARROW, (0.2, 0.6, 1.0, 1.0), (0.001, 0.002, 0.003),
+                          [tuple(tip.tolist()), tuple((tip + 0.03 * axis).tolist())], None, None),
+               MarkerSpec(1, "detection_cone", LINE_LIST, (1.0, 0.8, 0.2, 0.6), (0.0005, 0, 0),
+                          [tuple(p.tolist()) for p in cone_segments(tip, axis, self.cone_half_angle, 0.04)],
+                          None, None)]
+        if self.path:
+            out.append(MarkerSpec(2, "tip_path", LINE_STRIP, (0.9, 0.9, 0.9, 0.9), (0.0005, 0, 0), self.path,
+                                  None, None))
+        if self.heat_points:
+            low, high = min(self.heat_values), max(self.heat_values)
+            colours = [heat_colour(v, low, high) + (1.0,) for v in self.heat_values]
+            out.append(MarkerSpec(3, "phase1_heat_map", SPHERE_LIST, (1, 1, 1, 1), (0.002,) * 3, self.heat_points,
+                                  colours, None))
+        if source is not None:
+            out.append(MarkerSpec(4, "estimated_source", SPHERE, (1.0, 0.1, 0.1, 0.9), (0.004,) * 3, [], None,
+                                  tuple(float(v) for v in source)))
+        return out

@@ -5,6 +5,7 @@ the end and the estimated source; the CPS raw and Kalman-filtered against the st
 Phase I / Phase II boundary; the Phase I scan grids (one per round, blurred values, peak marked).
 """
 import math
+import warnings
 
 import numpy as np
 
@@ -18,9 +19,7 @@ def _phase_boundary(phase):
 def write_report(path, steps, rounds=None, summary=None):
     """Write the figure to ``path``. ``steps``: {column: array} of run_record.STEP_COLUMNS;
     ``rounds``: Scanner.rounds(0) dicts (may be empty); ``summary``: the summary dict."""
-    import warnings
-
-    import matplotlib
+    import matplotlib  # only a run that writes its report needs matplotlib (heavy; the summary does not)
 
     matplotlib.use("Agg")
     with warnings.catch_warnings():  # a mixed system/pip matplotlib warns about Axes3D, unused here

@@ -1,0 +1,169 @@
+"""A run's set-up from its checked parameters (no ROS): what is built before anything moves.
+
+``RunSetup(params)`` (``params`` from ``params.read_params``) checks the files and builds the
+objects of one run: the mode (the default: hybrid when its policy is shipped), the start pose and
+step caps of config/episodes.yaml (``control.protocol.RunProtocol``, as the evaluation), the
+controller's belief about the probe (the evaluation's noise settings by name), the controller
+itself (``control.modes.make_controller(mode, 1, ...)``: the very object the batched evaluation
+measures), the kinematics (KDL from the URDF, batched torch for the controller), the observation
+builder with its Kalman filter, and the numpy safety envelope that is the run's last gate.
+
+Bad input raises ``StartupError`` with one message naming the problem and its fix (or a
+``ValueError`` of the config, policy or controller code, which names the file and key):
+``startup_message`` turns either into the one line the node prints before it exits 2.
+"""
+import os
+import sys
+
+import numpy as np
+import torch
+
+from .. import config as cfg_mod
+from .. import paths
+from ..control import protocol
+from ..control.modes import MODES, controller_config, make_controller
+from ..control.observation import ObservationBuilder
+from ..control.safety import SafetyEnvelope, load_safety_config
+from ..probe.counting_noise import NoiseModel
+from ..probe.cps_filter import BatchedCpsKalman
+from ..probe.probe_model import ProbeParams
+from ..robot import kinematics as kin_mod
+from ..robot import psm_model
+from ..robot.batched_kinematics import BatchedPsmKinematics
+from ..robot.kinematics import PsmKinematics
+from .markers import cone_half_angle
+from .outcomes import StartupError
+from .servo_stream import ticks_per_decision
+
+
+def _stderr_warning(text):
+    sys.stderr.write("hybrid_localize: %s\n" % text)
+
+
+def default_mode(warn=_stderr_warning):
+    """hybrid when it is registered and its policy file is there; else scan, with a warning."""
+    if "hybrid" in MODES:
+        try:
+            path = controller_config(None)["hybrid"]["policy_path"]
+            path = paths.resolve(path)
+        except (KeyError, ValueError):
+            path = None
+        if path and os.path.isfile(path):
+            return "hybrid"
+        warn("no ~mode given and the hybrid policy %s is not there: running scan mode" % path)
+    return "scan"
+
+
+def _existing(path, what, fix):
+    if not os.path.isfile(path):
+        raise StartupError("%s %s does not exist. Fix: %s" % (what, path, fix))
+    return path
+
+
+def startup_message(message, limit=700):
+    """A start-up error on one line, its middle elided when very long (a torch error inside a
+    policy one), with a fix named."""
+    text = " ".join(str(message).split())
+    if len(text) > limit:
+        text = text[:limit // 2] + " [...] " + text[-(limit // 2 - 10):]
+    if "fix" not in text.lower() and "use " not in text.lower():
+        text += ". Fix: correct the file, key or parameter named here (config files are strict: docs/localize_node.md)"
+    return text
+
+
+class RunSetup:
+    """The checked set-up of one run; see the module docstring. ``warn(text)`` takes a warning
+    that is no error (the default mode falling back to scan)."""
+
+    def __init__(self, params, warn=_stderr_warning):
+        torch.set_num_threads(1)  # 2 threads were 5x slower on a shared 2-core machine
+        self.params = p = params
+        self.arm_name = p["arm"]
+        self.frame = "%s_base" % self.arm_name
+        self.mode = p["mode"] or default_mode(warn)
+        if self.mode not in MODES:
+            raise StartupError("parameter ~mode: %r is not available. Fix: one of %s"
+                               % (self.mode, ", ".join(sorted(MODES))))
+        self.rate, self.servo_rate = p["rate"], p["servo_rate"]
+        self.ticks = ticks_per_decision(self.rate, self.servo_rate)
+        self.dry_run = p["dry_run"]
+        self.record_base = paths.record_base(p["record_dir"])
+        self.retract_m = p["retract_mm"] / 1000.0
+
+        # Start pose and step caps (config/episodes.yaml, as the evaluation).
+        ep_path = p["episodes_config"] or paths.config_file(protocol.CONFIG_NAME)
+        run_protocol = protocol.RunProtocol.from_config(ep_path)
+        self.start_q = np.asarray(run_protocol.start_q if p["start_joints"] is None else p["start_joints"],
+                                  dtype=float).reshape(-1)
+        if self.start_q.shape != (6,) or not psm_model.within_limits(self.start_q):
+            raise StartupError("parameter ~start_joints: %s is outside the PSM's joint limits. Fix: 6 values within "
+                               "%s .. %s" % (self.start_q.tolist(), psm_model.JOINT_LOWER.tolist(),
+                                             psm_model.JOINT_UPPER.tolist()))
+        self.max_phase1 = run_protocol.max_phase1_steps
+        self.max_phase2 = run_protocol.max_phase2_steps
+        self.max_steps = p["max_steps"] if p["max_steps"] > 0 else self.max_phase1 + self.max_phase2
+
+        # The controller's belief about the probe: the evaluation's noise settings by name.
+        noise_name = p["noise"] or NoiseModel.from_config().kind
+        act, bg = p["activity_scale"], p["background_scale"]
+        if noise_name in protocol.NOISE_NAMES:
+            setting = run_protocol.noise_setting(noise_name, act, bg, None)
+            self.probe_params, self.noise = setting.params, setting.noise
+        else:
+            self.noise = NoiseModel("none")
+            self.probe_params = ProbeParams.from_config()
+            if act is not None or bg is not None:
+                self.probe_params = self.probe_params.replace(
+                    activity_scale=float(act if act is not None else self.probe_params.activity_scale),
+                    background_scale=float(bg if bg is not None else self.probe_params.background_scale))
+
+        # Controller config (+ the policy file of a policy mode).
+        self.config_path = os.path.abspath(p["config"] or paths.config_file("controller.yaml"))
+        _existing(self.config_path, "the controller config (~config)", "give an existing file in ~config or "
+                  "leave it empty for config/controller.yaml")
+        config = controller_config(self.config_path)
+        self.policy_path = None
+        section = config.get(self.mode, {})
+        if "policy_path" in section:
+            if p["policy"]:
+                config[self.mode] = dict(section, policy_path=os.path.abspath(p["policy"]))
+            self.policy_path = paths.resolve(config[self.mode]["policy_path"])
+            _existing(self.policy_path, "the policy file of mode %s" % self.mode,
+                      "give the policy in ~policy, train one (scripts/train_policy.py, docs/policy.md), or run "
+                      "_mode:=scan")
+        elif p["policy"]:
+            raise StartupError("parameter ~policy given, but mode %r uses no policy. Fix: drop ~policy or choose "
+                               "_mode:=hybrid or drl" % self.mode)
+        self.config = config
+
+        # The safety envelope: the same config for the controller's envelope and the run's last gate.
+        self.safety_path = p["safety_config"] or paths.config_file("safety.yaml")
+        _existing(self.safety_path, "the safety config (~safety_config)", "give an existing file or leave it "
+                  "empty for config/safety.yaml")
+        safety_section = load_safety_config(self.safety_path)
+
+        # Kinematics: the URDF for KDL, the probe transform of config/kinematics.yaml for both.
+        kin_path = p["kinematics_config"] or paths.config_file(kin_mod.CONFIG_NAME)
+        _existing(kin_path, "the kinematics config (~kinematics_config)", "give an existing file or leave it "
+                  "empty for config/kinematics.yaml")
+        probe = cfg_mod.load_config(kin_path, {"probe": kin_mod.PROBE_SCHEMA})["probe"]
+        self.urdf_path = p["urdf"] or paths.package_file(*kin_mod.URDF_FILE)
+        _existing(self.urdf_path, "the PSM URDF (~urdf)", "regenerate the shipped one with `rosrun dvrk_radioguide "
+                  "generate_psm_urdf.py`, or give your URDF's path in ~urdf")
+        try:
+            self.kdl = PsmKinematics(self.urdf_path, probe["xyz"], probe["rpy"])
+        except ValueError as exc:
+            raise StartupError("the PSM URDF %s cannot be used: %s. Fix: regenerate it with `rosrun dvrk_radioguide "
+                               "generate_psm_urdf.py`, or give a PSM URDF in ~urdf" % (self.urdf_path, exc))
+        self.kin = BatchedPsmKinematics.from_kinematics(self.kdl, dtype=torch.float64, device="cpu")
+        self.kalman = BatchedCpsKalman.from_config(1, noise=self.noise, like=torch.zeros(1, dtype=torch.float64))
+        self.builder = ObservationBuilder(self.kin, self.kalman, dt=1.0 / self.rate)
+        self.controller = make_controller(self.mode, 1, self.kin, self.probe_params, self.noise, config=config,
+                                          device="cpu", safety=safety_section, control_period_s=1.0 / self.rate)
+        self.envelope = SafetyEnvelope(self.kdl, safety_section, control_period_s=1.0 / self.rate)
+        reason = self.envelope.check_setpoint(None, self.start_q)
+        if reason is not None:
+            raise StartupError("the start pose %s breaks the safety envelope (%s). Fix: a start pose inside the "
+                               "joint limits less the margins of %s" % (np.round(self.start_q, 4).tolist(), reason,
+                                                                        self.safety_path))
+        self.cone = cone_half_angle(self.probe_params)
