@@ -13,7 +13,7 @@ import pytest
 from dvrk_radioguide.run.fake_transport import FakeTransport
 from dvrk_radioguide.run.localize_run import run_localization
 from dvrk_radioguide.run.outcomes import EXIT_BAD_PARAMS, EXIT_NOT_LOCALIZED, EXIT_ROBOT
-from dvrk_radioguide.run.run_record import ABORT_KINDS
+from dvrk_radioguide.run.run_record import ABORT_KINDS, read_summary
 
 from run_support import PERIOD, TARGET, Run, keep_torch_threads, record_is_complete  # noqa: F401 - autouse
 
@@ -168,4 +168,6 @@ def test_the_node_runs_from_its_parameters_to_its_exit_code(tmp_path):
     assert code == EXIT_NOT_LOCALIZED and len(made) == 1 and made[0].bag_closed
     folder = made[0].status["record"]
     assert os.path.dirname(folder) == str(tmp_path) and record_is_complete(folder)
+    summary = read_summary(folder)  # both durations on the transport's clocks (wall: with the set-up)
+    assert summary["wall_duration_s"] >= summary["duration_s"] > 0
     assert any(line.startswith("==== localisation summary") for line in lines)

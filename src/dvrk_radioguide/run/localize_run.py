@@ -77,17 +77,17 @@ class LocalizeRun:
 
     ``say(text)`` prints a console line; ``input_fn``/``console`` are the operator's console
     (``operator_console.Prompter``: default stdin when it is a terminal, else the transport's
-    remote answers); ``wall_start`` is when the node started (wall clock, default now).
-    Creates the record folder (and opens the bag in it) and connects the transport.
+    remote answers); ``setup_s``: the wall-clock seconds the set-up took (counted in the run's
+    wall duration). Creates the record folder (and opens the bag in it) and connects the transport.
     """
 
-    def __init__(self, setup, transport, say=_print, input_fn=None, console=None, wall_start=None):
+    def __init__(self, setup, transport, say=_print, input_fn=None, console=None, setup_s=0.0):
         self.setup = s = setup
         self.transport = t = transport
         self.controller = s.controller
         self.envelope = s.envelope
         self.say = say
-        self.wall_start = t.wall_time() if wall_start is None else wall_start
+        self.wall_start = t.wall_time() - setup_s
         self.started_at = time.strftime("%Y-%m-%dT%H:%M:%S")
         # Record folder first: everything after this leaves a record.
         self.record_dir = new_record_dir(s.record_base, s.mode)
@@ -710,10 +710,11 @@ def run_localization(private, use_sim_time, clock_step, make_transport, startup_
     transport = None
     try:
         params = read_params(private, use_sim_time, float(clock_step))
-        wall_start = time.time()
+        started = time.monotonic()
         setup = RunSetup(params) if warn is None else RunSetup(params, warn)
         transport = make_transport(setup)
-        run = LocalizeRun(setup, transport, say=say, input_fn=input_fn, console=console, wall_start=wall_start)
+        run = LocalizeRun(setup, transport, say=say, input_fn=input_fn, console=console,
+                          setup_s=time.monotonic() - started)
     except (StartupError, ParamError, ValueError, OSError) as exc:
         # ConfigError, PolicyError, ControllerError... name the file and key
         if transport is not None:
@@ -725,6 +726,8 @@ def run_localization(private, use_sim_time, clock_step, make_transport, startup_
             startup_failed(message)
         return EXIT_BAD_PARAMS
     except KeyboardInterrupt:
+        if transport is not None:
+            transport.close_bag()
         sys.stderr.write("hybrid_localize: Ctrl+C during start-up; nothing was commanded\n")
         return EXIT_OPERATOR
     try:
