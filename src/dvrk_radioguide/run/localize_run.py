@@ -96,8 +96,6 @@ class LocalizeRun:
             t.open_bag(os.path.join(self.record_dir, self.bag_file))
         t.connect()
         self.arm = t.arm
-        # Ctrl+C or a shutdown while a move_jp runs: hold, while the arm can still be commanded.
-        t.on_shutdown(self._hold_at_shutdown)
         self.prompter = Prompter(
             auto_confirm=s.params["auto_confirm"], print_fn=say, is_shutdown=t.is_shutdown, remote=t.take_answer,
             sleep=t.sleep, input_fn=input_fn, console=console,
@@ -121,6 +119,8 @@ class LocalizeRun:
         self._used_reading = 0    # index of the last probe reading a decision used
         self._moving = False      # a move_jp (or homing) may be running on the arm
         self._hold_sent = False
+        # Ctrl+C or a shutdown while a move_jp runs: hold, while the arm can still be commanded.
+        t.on_shutdown(self._hold_at_shutdown)
 
     # -- small helpers ----------------------------------------------------------------------------
     def _abort(self, reason, code=EXIT_ROBOT, kind="internal"):
@@ -141,12 +141,12 @@ class LocalizeRun:
         ENABLED, homed (``homed``), no new error text or "not ready" warning since the start, and
         (``data``) measured_js and measured_cp fresh and valid.
         """
-        s, t = self.setup.params, self.transport
+        p, t = self.setup.params, self.transport
         self._check_shutdown(where)
         h = self.arm.health()
         errors, warnings = self.arm.texts_since(self.text_mark)
-        verdict = watchdog(t.now(), h["state"], h["js_received"], h["cp_received"], s["max_js_age"],
-                           s["max_cp_age"], h["js_consecutive"], h["js_rejection"], s["max_rejected_js"],
+        verdict = watchdog(t.now(), h["state"], h["js_received"], h["cp_received"], p["max_js_age"],
+                           p["max_cp_age"], h["js_consecutive"], h["js_rejection"], p["max_rejected_js"],
                            errors, warnings, require_homed=homed, require_cp=data)
         if verdict is None or (not data and verdict[0] in ("stale_js", "stale_cp", "bad_js", "time_backwards")):
             return
