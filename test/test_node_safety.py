@@ -1,6 +1,7 @@
 """The robot node's fail-closed pieces, without ROS: measured_js validation, the watchdog run
-before every command, the arm-name and namespace rules, the private-parameter check (start-up
-errors, exit 2), the v2 run-record keys of an abort, and the interruptible console read."""
+before every command, the arm-name and namespace rules (the arm client's publishers under
+/<arm>/, the node's own ones private), the private-parameter check (start-up errors, exit 2),
+the v2 run-record keys of an abort, and the interruptible console read."""
 import ast
 import json
 import os
@@ -11,8 +12,8 @@ import pytest
 from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.config import ConfigError
 from dvrk_radioguide.run.params import PARAMS, ParamError, read_params
-from dvrk_radioguide.run.localize_tools import (ARM_COMMAND_TOPICS, JointStateValidator, LocalizeError, arm_topic,
-                                            check_arm_name, watchdog)
+from dvrk_radioguide.robot.arm_namespace import ARM_COMMAND_TOPICS, ArmNameError, arm_topic, check_arm_name
+from dvrk_radioguide.run.watchdog import JointStateValidator, watchdog
 from dvrk_radioguide.run.operator_console import read_line
 from dvrk_radioguide.run.run_record import ABORT_KINDS, RunRecordError, make_summary, validate_summary
 
@@ -131,7 +132,7 @@ def test_arm_names_accepted(name):
 
 @pytest.mark.parametrize("name", ["", "PSM1/x", "../PSM2", "1PSM", "PSM 1", "PSM1;rm", "~PSM1"])
 def test_arm_names_refused_with_the_fix(name):
-    with pytest.raises(LocalizeError, match="PSM1, PSM2 or PSM3"):
+    with pytest.raises(ArmNameError, match="PSM1, PSM2 or PSM3"):
         check_arm_name(name)
 
 
@@ -139,7 +140,7 @@ def test_every_command_topic_is_under_the_arm():
     for arm in ("PSM1", "PSM2", "PSM3"):
         for name in ARM_COMMAND_TOPICS:
             assert arm_topic(arm, name) == "/%s/%s" % (arm, name)
-    with pytest.raises(LocalizeError):
+    with pytest.raises(ArmNameError):
         arm_topic("PSM1", "../PSM2/servo_jp")
 
 
@@ -160,11 +161,21 @@ def test_arm_client_publishes_only_through_arm_topic():
 
 
 def test_localize_node_publishes_only_private_topics():
-    calls = list(_publisher_calls(os.path.join(SRC, "ros", "localize_node.py")))
-    assert calls
-    for call in calls:
-        first = call.args[0]
-        assert isinstance(first, ast.Constant) and first.value.startswith("~"), ast.dump(first)
+    # The ROS edge makes every publisher of its own through node_publishers (rospy.Publisher as
+    # ``make``): all of them private, the dry-run stream only in a dry run.
+    from dvrk_radioguide.ros.localize_node import node_publishers
+
+    for dry_run in (False, True):
+        made = []
+        pubs = node_publishers(lambda name, kind, **kw: made.append((name, kind, kw)) or name, dry_run)
+        names = [name for name, _, _ in made]
+        assert names and all(name.startswith("~") and ".." not in name for name in names), names
+        assert ("~dry_run/servo_jp" in names) == dry_run
+        assert set(pubs) == {name[1:] for name in names}
+        assert {"~status", "~cps_raw", "~cps_filtered", "~estimated_source", "~markers"} <= set(names)
+    made = []
+    node_publishers(lambda name, kind, **kw: made.append(name), True, names=("status",))
+    assert made == ["~status"]
 
 
 # -- start-up parameters --------------------------------------------------------------------------

@@ -14,7 +14,7 @@ on FAULT (or DISABLED during a move).
 
 Fail-closed pieces the localisation node relies on:
 
-- every ``measured_js`` sample is checked (``localize_tools.JointStateValidator``: finite, six
+- every ``measured_js`` sample is checked (``run.watchdog.JointStateValidator``: finite, six
   positions, the PSM's names, stamps not going backwards); a rejected one is counted with its
   reason and never becomes the latest; ``measured_cp`` samples must be finite;
 - ``commands=False`` (the node's ``~dry_run``) creates no command publisher at all: every
@@ -37,24 +37,10 @@ from std_msgs.msg import String
 from std_msgs.msg import Empty
 
 from ..robot import psm_model
-from ..run.localize_tools import JointStateValidator, arm_topic, check_arm_name
+from ..robot.arm_namespace import arm_topic, check_arm_name
+from ..run.transport import CommandRefused, CommandsDisabled, StaleData  # noqa: F401 - this client raises them
+from ..run.watchdog import JointStateValidator
 from .crtk import OperatingState, StringStamped
-
-
-class StaleData(RuntimeError):
-    """A measurement is missing or older than the caller accepts."""
-
-
-class CommandsDisabled(RuntimeError):
-    """A command was asked of a client made with ``commands=False`` (a dry run): nothing was sent."""
-
-
-class CommandRefused(RuntimeError):
-    """The ``guard`` refused a setpoint: nothing was sent. ``reason`` says why."""
-
-    def __init__(self, reason):
-        super(CommandRefused, self).__init__(reason)
-        self.reason = reason
 
 
 def pose_to_matrix(pose):
