@@ -59,8 +59,27 @@ def test_validator_time_backwards_is_rejected_and_not_stored():
         q, rej = v.check(NAMES, Q, 4.99 - 0.01 * k)
         assert q is None and rej[0] == "time_backwards"
     assert v.last_stamp == 5.0 and v.consecutive == 3 and v.counts["time_backwards"] == 3
-    assert v.check(NAMES, Q, 5.0)[1] is None  # an equal stamp is accepted: the streak ends
+    assert v.check(NAMES, Q, 5.0) == (None, None)  # an equal stamp is a repeat: no new sample
+    assert v.consecutive == 3 and v.accepted == 1
+    assert v.check(NAMES, Q, 5.01)[1] is None  # a newer one is accepted: the streak ends
     assert v.consecutive == 0 and v.counts["time_backwards"] == 3
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.4e-6, -0.4e-6, 0.99e-6, -0.99e-6])
+def test_validator_a_repeated_stamp_is_no_new_sample(offset):
+    """The dVRK bridge restamps a state it publishes twice within rounding, either way."""
+    v = JointStateValidator()
+    assert v.check(NAMES, Q, 5.0)[1] is None
+    assert v.check(NAMES, Q, 5.0 + offset) == (None, None)
+    assert v.repeats == 1 and v.accepted == 1 and v.consecutive == 0 and sum(v.counts.values()) == 0
+    assert v.last_stamp == 5.0
+
+
+def test_validator_a_real_step_back_is_still_refused():
+    v = JointStateValidator()
+    assert v.check(NAMES, Q, 5.0)[1] is None
+    q, rej = v.check(NAMES, Q, 5.0 - 2e-6)
+    assert q is None and rej[0] == "time_backwards" and v.repeats == 0
 
 
 # -- the watchdog -------------------------------------------------------------------------------

@@ -33,6 +33,8 @@ FAULTS = [
     ("wrong_names", 3, "bad_js", STALE_BOUND),
     ("time_backwards", 3, "time_backwards", STALE_BOUND),
     ("probe_stop", 3, "stale_cps", 2 * PERIOD),
+    # The bridge republishing its last state for ever: no new sample, stale by the age limit.
+    ("repeat_only", 1, "stale_js", STALE_BOUND),
 ]
 
 
@@ -89,6 +91,18 @@ def test_one_bad_sample_is_rejected_and_the_run_goes_on(tmp_path, kind, counter)
     assert r.go() == EXIT_NOT_LOCALIZED
     s = r.summary
     assert s["outcome"] == "not_localized" and s["steps"] == 8 and s["rejected_js"][counter] == 1
+
+
+def test_repeated_stamps_of_the_dvrk_bridge_are_ridden_through(tmp_path):
+    """Every state published twice, the second stamped 0.4 us earlier or later (the dVRK bridge's
+    restamping): no sample is rejected, the repeats are counted, the run localises."""
+    r = Run(tmp_path, retract_mm=0)
+    r.fake.inject("repeat_stamps")
+    assert r.go() == 0
+    s = r.summary
+    assert s["outcome"] == "localized"
+    assert s["rejected_js"]["time_backwards"] == 0 and s["rejected_js"]["repeated_js"] > 100
+    assert s["rejected_js"]["repeated_js"] >= s["rejected_js"]["accepted_js"] - 2
 
 
 def test_a_fault_during_the_move_to_the_start_pose_aborts_it(tmp_path):

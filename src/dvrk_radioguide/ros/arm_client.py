@@ -160,8 +160,8 @@ class ArmClient(object):
 
     def _on_measured_js(self, msg):
         with self._lock:
-            q, rejection = self.js_validator.check(msg.name, msg.position, msg.header.stamp.to_sec())
-            if rejection is None:
+            q, _ = self.js_validator.check(msg.name, msg.position, msg.header.stamp.to_sec())
+            if q is not None:  # rejected samples and repeats never become the latest
                 latest = self._latest.setdefault("measured_js", _Latest())
                 latest.msg, latest.received, latest.q = msg, rospy.get_rostime(), q
                 latest.count += 1
@@ -225,6 +225,7 @@ class ArmClient(object):
             out = dict(self.js_validator.counts)
             out["rejected_cp"] = self.rejected_cp
             out["accepted_js"] = self.js_validator.accepted
+            out["repeated_js"] = self.js_validator.repeats
             return out
 
     def _on_state(self, msg):

@@ -46,12 +46,13 @@ FAULTS = {
     "nan_persist": "every measured_js sample has NaN positions",
     "wrong_names": "measured_js carries joint names that are not the PSM's",
     "time_backwards": "measured_js stamps run backwards",
+    "repeat_stamps": "every measured_js state is sent twice, the repeat restamped 0.4 us earlier or later "
+                     "(the dVRK bridge publishing its latest state)",
+    "repeat_only": "measured_js repeats its last state for ever (the arm's state no longer updates)",
     "probe_stop": "no more probe readings",
     "probe_nan": "one probe reading with a NaN rate",
     "resume": "clear every injected fault except FAULT",
 }
-#: Faults that stay on until ``resume``.
-_PERSISTENT = ("stop_publishing", "stop_measured_cp", "nan_persist", "wrong_names", "time_backwards", "probe_stop")
 
 
 class ScriptedOperator:
@@ -108,6 +109,8 @@ class FakeArm(Arm):
         self.faults = set()
         self._nan_once = False
         self._backwards_stamp = None
+        self._published = None    # (names, positions, stamp) of the last measured_js sent
+        self._repeats = 0
         self._events(self.mock.startup_events)
 
     # -- the mock's side ------------------------------------------------------------------------
@@ -136,11 +139,27 @@ class FakeArm(Arm):
         if "time_backwards" in self.faults:
             self._backwards_stamp = (t if self._backwards_stamp is None else self._backwards_stamp) - self.world.tick_s
             stamp = self._backwards_stamp
-        q, rejection = self.js_validator.check(names, positions, stamp)
-        if rejection is None:
-            self.js = (q, t)
+        if "repeat_only" in self.faults and self._published is not None:
+            # The bridge keeps sending its last state: the arm's state no longer updates.
+            self._receive(*self._repeat())
+        else:
+            self._published = (names, positions, stamp)
+            self._receive(names, positions, stamp)
+            if "repeat_stamps" in self.faults:
+                # The bridge publishes the same state twice, restamped within rounding either way.
+                self._receive(*self._repeat())
         if "stop_measured_cp" not in self.faults:
             self.cp_received, self.cp_q = t, self.mock.position
+
+    def _repeat(self):
+        names, positions, stamp = self._published
+        self._repeats += 1
+        return names, positions, stamp + (0.4e-6 if self._repeats % 2 else -0.4e-6)
+
+    def _receive(self, names, positions, stamp):
+        q, _ = self.js_validator.check(names, positions, stamp)
+        if q is not None:  # rejected samples and repeats never become the latest
+            self.js = (q, self.world.t)
 
     def inject(self, kind):
         t = self.world.t
@@ -236,6 +255,7 @@ class FakeArm(Arm):
         out = dict(self.js_validator.counts)
         out["rejected_cp"] = self.rejected_cp
         out["accepted_js"] = self.js_validator.accepted
+        out["repeated_js"] = self.js_validator.repeats
         return out
 
     def _command(self, name):
@@ -389,6 +409,16 @@ class FakeTransport(Transport):
         """Run ``action()`` once, as soon as ``predicate(self)`` holds (checked at every event and
         status)."""
         self._triggers.append([predicate, action])
+
+    def _repeat(self):
+        names, positions, stamp = self._published
+        self._repeats += 1
+        return names, positions, stamp + (0.4e-6 if self._repeats % 2 else -0.4e-6)
+
+    def _receive(self, names, positions, stamp):
+        q, _ = self.js_validator.check(names, positions, stamp)
+        if q is not None:  # rejected samples and repeats never become the latest
+            self.js = (q, self.world.t)
 
     def inject(self, kind):
         """One of ``FAULTS``, now."""

@@ -22,13 +22,26 @@ class JointStateValidator:
     """Checks each ``measured_js`` sample; keeps the counts the node reports.
 
     ``check(names, positions, stamp_s)`` returns ``(q, None)`` with ``q`` (6,) in the dVRK
-    order for a good sample, or ``(None, (reason, text))`` for a rejected one, where ``reason``
-    is a key of ``REJECT_KINDS``. A rejected sample never becomes the latest: stamps are
-    compared with the last accepted one (a stamp equal to it is accepted, an older one is not).
+    order for a good sample, ``(None, (reason, text))`` for a rejected one, where ``reason``
+    is a key of ``REJECT_KINDS``, and ``(None, None)`` for a repeat. A rejected sample never
+    becomes the latest: stamps are compared with the last accepted one.
+
+    A repeat is a sample stamped within ``REPEAT_TOLERANCE_S`` of the last accepted one, either
+    way. The dVRK's ROS bridge publishes the arm's latest state at its own rate and stamps each
+    message "now minus the state's age", read from two clocks (cisst-ros ``mtsCISSTToROSHeader``):
+    a state published twice gets the same stamp to within the rounding of those two reads, a
+    little earlier or later. That is no new sample and no clock going backwards; it is counted
+    (``repeats``) and otherwise ignored, so it neither refreshes the sample's age nor counts as a
+    rejection. Only a stamp older than that is ``time_backwards``; a stream of repeats alone goes
+    stale by the age limit.
     """
+
+    #: Stamps this close to the last accepted one (s, either way) mark a repeated sample.
+    REPEAT_TOLERANCE_S = 1e-6
 
     def __init__(self):
         self.counts = {k: 0 for k in REJECT_KINDS}
+        self.repeats = 0
         self.accepted = 0
         self.consecutive = 0          # rejections since the last accepted sample
         self.last_rejection = None    # (reason, text)
@@ -60,6 +73,9 @@ class JointStateValidator:
         if not np.all(np.isfinite(q)):
             return self._reject("non_finite", "measured_js holds non-finite positions %s" % q.tolist())
         stamp_s = float(stamp_s)
+        if self.last_stamp is not None and abs(stamp_s - self.last_stamp) < self.REPEAT_TOLERANCE_S:
+            self.repeats += 1
+            return None, None
         if self.last_stamp is not None and stamp_s < self.last_stamp:
             return self._reject("time_backwards", "measured_js stamp %.6f s is %.6f s older than the previous "
                                 "sample's" % (stamp_s, self.last_stamp - stamp_s))
