@@ -257,7 +257,7 @@ def _summary(**over):
 
 def test_abort_summary_keys():
     s = _summary()
-    assert s["schema_version"] == 2 and s["abort_kind"] == "stale_js" and s["t_last_command"] < s["t_abort"]
+    assert s["schema_version"] == 3 and s["abort_kind"] == "stale_js" and s["t_last_command"] < s["t_abort"]
     with pytest.raises(RunRecordError, match="abort_kind"):
         _summary(abort_kind=None)
     with pytest.raises(RunRecordError, match="abort_kind"):
@@ -273,6 +273,14 @@ def test_abort_summary_keys():
     old["schema_version"] = 2
     with pytest.raises(RunRecordError, match="missing"):
         validate_summary(old)
+    # A version-2 record (before the start-up kinematics check) reads without that key only.
+    v2 = json.loads(json.dumps(ok))
+    del v2["kinematics_check"]
+    v2["schema_version"] = 2
+    validate_summary(v2)
+    v2["schema_version"] = 3
+    with pytest.raises(RunRecordError, match="kinematics_check"):
+        validate_summary(v2)
 
 
 # -- the console read that Ctrl+C can interrupt -----------------------------------------------------

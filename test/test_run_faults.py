@@ -10,6 +10,8 @@ import os
 
 import pytest
 
+from dvrk_radioguide import paths
+from dvrk_radioguide.robot.kinematics import URDF_FILE
 from dvrk_radioguide.run.fake_transport import FakeTransport
 from dvrk_radioguide.run.localize_run import run_localization
 from dvrk_radioguide.run.outcomes import EXIT_BAD_PARAMS, EXIT_NOT_LOCALIZED, EXIT_ROBOT
@@ -152,10 +154,13 @@ def _files(tmp_path):
     ({"start_joints": [0, 0, 0.3, 0, 0, 0]}, "outside the PSM's joint limits"),
     ({"start_joints": [0, 0, 0.0, 0, 0, 0]}, "breaks the safety envelope"),
     ({"arm": "PSM1/x"}, "not an arm name"),
+    ({"instrument": "PROGRASP"}, "~instrument: 'PROGRASP' is not"),
+    ({"instrument": "LARGE_NEEDLE_DRIVER:400006", "urdf": "SHIPPED_URDF"}, "differ by 52.4 mm at the jaw tip"),
 ])
 def test_bad_parameters_exit_2_before_anything_moves(tmp_path, capsys, private, words):
     yaml_file, bad_config = _files(tmp_path)
-    private = {k: {"YAML": yaml_file, "BAD_CONFIG": bad_config}.get(v, v) if isinstance(v, str) else v
+    files = {"YAML": yaml_file, "BAD_CONFIG": bad_config, "SHIPPED_URDF": paths.package_file(*URDF_FILE)}
+    private = {k: files.get(v, v) if isinstance(v, str) else v
                for k, v in private.items()}
     private.update(record_dir=str(tmp_path / "records"), auto_confirm=True)
     made, failed = [], []
@@ -185,3 +190,34 @@ def test_the_node_runs_from_its_parameters_to_its_exit_code(tmp_path):
     summary = read_summary(folder)  # both durations on the transport's clocks (wall: with the set-up)
     assert summary["wall_duration_s"] >= summary["duration_s"] > 0
     assert any(line.startswith("==== localisation summary") for line in lines)
+
+
+# -- the start-up kinematics check (issue: the instrument in use) ------------------------------
+
+LND = "LARGE_NEEDLE_DRIVER:400006"
+
+
+def test_a_console_with_another_instrument_is_refused_before_anything_moves(tmp_path):
+    """The console runs a Large Needle Driver, the node believes the ProGrasp: exit 2 after the
+    enable, which moves nothing; the message names the console's instrument and the fix."""
+    r = Run(tmp_path, fake=dict(instrument=LND))
+    assert r.go() == EXIT_BAD_PARAMS
+    s = r.summary
+    assert s["outcome"] == "aborted" and s["abort_kind"] == "kinematics"
+    assert LND in s["abort_reason"] and "_instrument:=%s" % LND in s["abort_reason"]
+    check = s["kinematics_check"]  # 50.8 mm of shaft and 1.6 mm of wrist-yaw a
+    assert check["ok"] is False and abs(check["position_error_mm"] - 52.4) < 0.1
+    assert r.commands(kinds=("servo_jp", "move_jp", "hold")) == []
+    sent = [payload for _, name, payload in r.commands(kinds=("state_command",))]
+    assert sent == ["enable"]  # enabled to read the joints (the dVRK sends none while disabled), not homed
+    assert r.fake.fake_arm.mock.position[2] == 0.0
+
+
+def test_the_instrument_of_the_console_passes_and_is_recorded(tmp_path):
+    r = Run(tmp_path, retract_mm=0, max_steps=5, instrument=LND, fake=dict(instrument=LND))
+    assert r.go() == EXIT_NOT_LOCALIZED
+    check = r.summary["kinematics_check"]
+    assert check["ok"] and check["instrument"] == LND and check["samples"] == 5
+    assert check["position_error_mm"] < 1e-3
+    assert any("kinematics (%s) agree" % LND in line for line in r.lines)
+

@@ -83,7 +83,7 @@ class ArmClient(object):
     """One arm (``PSM1``...) of a dVRK 2.2 console, or of the mock PSM."""
 
     def __init__(self, arm="PSM1", expected_interval=0.01, on_command=None, cartesian=True, commands=True,
-                 guard=None, measured_cp=None, on_measured_js=None, setpoint_js=True):
+                 guard=None, measured_cp=None, on_measured_js=None, setpoint_js=True, local_cp=None):
         self.arm = check_arm_name(arm)
         #: Called as ``on_measured_js(msg)`` with every measured_js message, good or rejected (e.g.
         #: to record it), so a client needs no second subscription to a 1 kHz topic.
@@ -135,7 +135,9 @@ class ArmClient(object):
             self._subs.append(rospy.Subscriber(ns + "setpoint_js", JointState, self._keep("setpoint_js"), queue_size=5))
         if cartesian or measured_cp:  # measured_cp only: ``cartesian=False, measured_cp=True``
             self._subs.append(rospy.Subscriber(ns + "measured_cp", PoseStamped, self._on_measured_cp, queue_size=5))
-        if cartesian:  # ``cartesian=False`` saves the 100 Hz local/measured_cp for a joint-space client
+        # ``cartesian=False`` saves the 100 Hz local/measured_cp for a joint-space client;
+        # ``local_cp=True`` keeps it (the start-up check of the kinematics compares with it).
+        if cartesian or local_cp:
             self._subs.append(rospy.Subscriber(ns + "local/measured_cp", PoseStamped, self._keep("local/measured_cp"),
                                                queue_size=5))
 

@@ -131,7 +131,7 @@ class RosTransport(Transport):
         record_js = None if self.bag is None else self._bag_callback(ns + "measured_js", 0.95 / self.bag_joint_rate)
         self.arm = ArmClient(self.arm_name, on_command=self._record, cartesian=False, measured_cp=True,
                              commands=not self.dry_run, on_measured_js=record_js, guard=self.guard,
-                             setpoint_js=False)
+                             setpoint_js=False, local_cp=True)
         self._subs = [rospy.Subscriber(self.reading_topic, ProbeReading, self._on_reading, queue_size=20),
                       rospy.Subscriber("~confirm", String, self._on_confirm, queue_size=5)]
         if self.bag is not None:  # measured_js is recorded through the arm client's own subscription

@@ -218,7 +218,8 @@ class FakeArm(Arm):
                 if topic == "operating_state":
                     if not self._states:
                         out.append("/%s/operating_state" % self.name)
-                elif (topic == "measured_js" and self.js is None) or (topic == "measured_cp" and self.cp_received is None):
+                elif (topic == "measured_js" and self.js is None) or \
+                        (topic in ("measured_cp", "local/measured_cp") and self.cp_received is None):
                     out.append("/%s/%s" % (self.name, topic))
             return out
 
@@ -318,6 +319,15 @@ class FakeArm(Arm):
         if self.present:
             self._events(self.mock.hold(self.world.t))
 
+    def measured_cp(self, max_age=None, local=False):
+        """The console's jaw-tip pose (4, 4) from its own kinematics (no base frame: ``local`` or not)."""
+        if self.cp_received is None:
+            raise StaleData("no measured_cp received from /%s yet" % self.name)
+        age = self.world.t - self.cp_received
+        if max_age is not None and age > max_age:
+            raise StaleData("/%s/measured_cp is %.3f s old (accepting %.3f s)" % (self.name, age, max_age))
+        return self.world.kinematics.fk_jaw(self.cp_q)
+
     def measured_jp(self, max_age=None):
         try:
             if self.js is None:
@@ -346,7 +356,8 @@ class FakeTransport(Transport):
 
     def __init__(self, target, arm_name="PSM1", guard=None, commands=True, arm_state="disabled",
                  arm_present=True, probe_present=True, mock_rate=100.0, probe_rate=10.0, probe_phase_s=0.005,
-                 noise=None, seed=0, initial_jp=None, start_time=1000.0, reading_topic="/gamma_probe/reading"):
+                 noise=None, seed=0, initial_jp=None, start_time=1000.0, reading_topic="/gamma_probe/reading",
+                 instrument=psm_model.DEFAULT_INSTRUMENT):
         self.t = float(start_time)
         self.t0 = self.t
         self.tick_s = 1.0 / mock_rate
@@ -370,7 +381,8 @@ class FakeTransport(Transport):
         joint_model = ServoJointModel.from_config(dict(section, dt=self.tick_s))
         self._arm = FakeArm(self, arm_name, joint_model, [0.0] * 6 if initial_jp is None else initial_jp,
                             commands=commands, guard=guard, present=arm_present)
-        self.kinematics = PsmKinematics.from_config()
+        # The console's kinematics: its measured_cp and the probe's true pose follow its instrument.
+        self.kinematics = PsmKinematics.from_config(instrument=instrument)
         base = NoiseModel.from_config()
         self.probe = SimulatedProbe(self.kinematics.probe_transform, ProbeParams.from_config(),
                                     NoiseModel(noise or base.kind, dwell_s=self.probe_s, sigma_abs=base.sigma_abs,

@@ -39,6 +39,7 @@ import torch
 from ..control.controller import PHASE_DONE, PHASE_NAMES, PHASE_POLICY, PHASE_SCAN
 from ..robot import psm_model
 from ..robot.kinematics import IKError
+from ..robot.kinematics_check import compare_with_console
 from .geometry import estimate_geometry, retract_pose
 from .markers import RunMarkers
 from .operator_console import OperatorAbort, Prompter, format_arm_state, format_step_line, format_summary
@@ -57,6 +58,8 @@ from .watchdog import REJECT_KINDS, watchdog
 TEXT_SETTLE_S = 0.3
 #: A FAULT's error text may arrive a few ms before its operating_state: wait this long for it.
 FAULT_STATE_GRACE_S = 0.05
+#: The start-up kinematics check: this many (measured_js, local/measured_cp) pairs, this far apart.
+KINEMATICS_SAMPLES, KINEMATICS_SAMPLE_S = 5, 0.02
 #: Wall-clock pauses of the run's polling loops (s): the probe topic, the text subscriptions,
 #: a FAULT's state after its text; the watchdog's period while waiting for a reading; the wait
 #: between looks at the readings; the watchdog's period while a move_jp runs.
@@ -107,6 +110,7 @@ class LocalizeRun:
         self.steps = StepLog()
         self.markers = RunMarkers(s.cone)
         self.registered = None
+        self.kinematics_check = None  # the start-up check's figures (summary.json)
         self.phase1 = self.phase2 = self.moved = 0
         self.t_start = self.t_loc_start = self.t_loc_end = None
         self.final_tip = None
@@ -322,6 +326,7 @@ class LocalizeRun:
                 raise self._abort("%s did not become ENABLED: %s" % (
                     arm_name, format_arm_state(arm_name, self.arm.operating_state())), EXIT_ROBOT, "arm_state")
         self._watchdog("the enable", homed=False, data=False)
+        self.check_kinematics()
         if not self.arm.is_homed():
             self.set_status(state="confirm_home")
             self.confirm("Home %s? THE ARM MOVES to the home pose %s (insertion %.0f mm)."
@@ -342,6 +347,39 @@ class LocalizeRun:
                               EXIT_ROBOT, "stale_cp" if missing == ["/%s/measured_cp" % arm_name] else "stale_js")
         self._watchdog("the start-up checks")
         self.say("[localize] %s" % format_arm_state(arm_name, self.arm.operating_state()))
+
+    def check_kinematics(self):
+        """Our FK of measured_js against the console's local/measured_cp, before anything moves.
+
+        The arm is enabled and stands still (the dVRK publishes no joint state while disabled);
+        a disagreement (another instrument on the console, a kinematics file of its own) stops
+        the run with exit 2 and says which and by how much (``robot.kinematics_check``).
+        """
+        s, arm_name = self.setup, self.setup.arm_name
+        missing = self.arm.wait_for_connections(timeout=s.params["connect_timeout"],
+                                                topics=("measured_js", "local/measured_cp"))
+        if missing:
+            raise self._abort("cannot check our kinematics against %s: no %s after %.0f s. Fix: a dVRK 2.x console "
+                              "publishes both while ENABLED; check the console" % (
+                                  arm_name, " or ".join(missing), s.params["connect_timeout"]),
+                              EXIT_BAD_PARAMS, "kinematics")
+        samples = []
+        for _ in range(KINEMATICS_SAMPLES):
+            try:
+                pose = self.arm.measured_cp(max_age=s.params["max_cp_age"], local=True)
+            except StaleData as exc:
+                raise self._abort("cannot check our kinematics: %s" % exc, EXIT_ROBOT, "stale_cp")
+            samples.append((self.measured_q(), pose))
+            self.transport.sleep(KINEMATICS_SAMPLE_S)
+        verdict = compare_with_console(samples, s.kdl.fk_jaw, s.instrument)
+        self.kinematics_check = {"instrument": s.instrument, "samples": verdict.samples,
+                                 "position_error_mm": 1e3 * verdict.position_error_m,
+                                 "rotation_error_deg": math.degrees(verdict.rotation_error_rad), "ok": verdict.ok}
+        if not verdict.ok:
+            raise self._abort(verdict.diagnosis, EXIT_BAD_PARAMS, "kinematics")
+        self.say("[localize] kinematics (%s) agree with %s's local/measured_cp: %.3f mm, %.3f deg over %d samples"
+                 % (s.instrument, arm_name, 1e3 * verdict.position_error_m, math.degrees(verdict.rotation_error_rad),
+                    verdict.samples))
 
     def register(self):
         name = self.setup.params["register_param"]
@@ -681,7 +719,7 @@ class LocalizeRun:
             cycle_period=period_stats(self.decision_times),
             decision_time=None if dms.size == 0 else {"mean": float(dms.mean()), "p99": float(np.percentile(dms, 99)),
                                                        "max": float(dms.max())},
-            safety=safety, rejected_js=rejected, files=files)
+            safety=safety, rejected_js=rejected, kinematics_check=self.kinematics_check, files=files)
         self.steps.write_csv(os.path.join(self.record_dir, "steps.csv"))
         write_summary(self.record_dir, summary)
         try:

@@ -11,6 +11,7 @@ the class every YAML config section is described with too.
 import collections
 
 from ..config import NOT_GIVEN, Clock, Field, ParamError, did_you_mean
+from ..robot import psm_model
 from ..robot.arm_namespace import ArmNameError, check_arm_name
 
 __all__ = ["PARAMS", "ParamError", "read_params"]
@@ -53,7 +54,13 @@ PARAMS = collections.OrderedDict([
     ("safety_config", Field(str, "", "safety envelope config (default config/safety.yaml)")),
     ("episodes_config", Field(str, "", "start pose and step caps (default config/episodes.yaml)")),
     ("kinematics_config", Field(str, "", "probe transform (default config/kinematics.yaml)")),
-    ("urdf", Field(str, "", "PSM URDF (default urdf/psm_prograsp_probe.urdf)")),
+    ("instrument", Field(str, psm_model.DEFAULT_INSTRUMENT, "the instrument holding the probe, by the dVRK's tool "
+                         "name (its DH values)", choices=tuple(sorted(psm_model.INSTRUMENTS)),
+                         fix="_instrument:=PROGRASP_FORCEPS:420093 (the paper's), PROGRASP_FORCEPS:400093, "
+                             "LARGE_NEEDLE_DRIVER:420006 or LARGE_NEEDLE_DRIVER:400006: the tool type your console "
+                             "has")),
+    ("urdf", Field(str, "", "PSM URDF (default: the chain of ~instrument; urdf/psm_prograsp_probe.urdf for the "
+                            "ProGrasp 420093)")),
     ("noise", Field(str, "", "the controller's belief about the probe noise: paper, poisson or none "
                              "(empty: config/probe.yaml's)", choices=("", "paper", "poisson", "none"),
                     fix="_noise:=poisson (honest for a real probe), paper or none")),

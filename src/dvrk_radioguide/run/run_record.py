@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 OUTCOMES = ("localized", "not_localized", "aborted")
 
 _NUM = (int, float)
@@ -62,12 +62,15 @@ SUMMARY_FIELDS = collections.OrderedDict([
                                "gate), setpoints_checked (per servo_jp), controller_ok/clipped/refused")),
     ("rejected_js", ("dict", False, "measured_js samples rejected by the node, by reason (non_finite, "
                                     "wrong_length, bad_names, time_backwards), and rejected_cp")),
+    ("kinematics_check", ("dict", False, "start-up check of our FK against the console's local/measured_cp: "
+                                         "instrument, samples, position_error_mm, rotation_error_deg, ok")),
     ("files", ("dict", True, "files of this record: bag, steps, report (names in the folder)")),
 ])
 
-#: Keys added in schema version 2: a version-1 summary (older records) may lack them.
-ADDED_IN_V2 = {"abort_kind": None, "t_abort": None, "t_last_command": None, "dry_run": False, "safety": None,
-               "rejected_js": None}
+#: Keys added after schema version 1: key -> (the version that added it, its default). An older
+#: summary (a record written before) may lack them.
+ADDED = {"abort_kind": (2, None), "t_abort": (2, None), "t_last_command": (2, None), "dry_run": (2, False),
+         "safety": (2, None), "rejected_js": (2, None), "kinematics_check": (3, None)}
 
 #: ``abort_kind`` codes: kind -> meaning (docs/localize_node.md, "Faults and aborts").
 ABORT_KINDS = collections.OrderedDict([
@@ -75,6 +78,8 @@ ABORT_KINDS = collections.OrderedDict([
     ("no_arm", "the arm namespace does not answer (exit 2)"),
     ("no_probe", "no publisher of the probe readings (exit 2)"),
     ("dry_run_not_ready", "dry run with an arm that is not ENABLED and homed (exit 2)"),
+    ("kinematics", "our kinematics and the console's local/measured_cp disagree: another instrument, another "
+                   "kinematics file (exit 2, before anything moved)"),
     ("operator", "the operator stopped the run: no, Ctrl+C, Ctrl+D, shutdown (exit 3)"),
     ("arm_state", "operating_state left ENABLED (FAULT, DISABLED, PAUSED) (exit 4)"),
     ("not_homed", "is_homed went false (exit 4)"),
@@ -147,10 +152,11 @@ def validate_summary(summary):
     unknown = sorted(set(summary) - set(SUMMARY_FIELDS))
     if unknown:
         raise RunRecordError("unknown summary key(s) %s" % unknown)
-    old = summary.get("schema_version") == 1
+    version = summary.get("schema_version")
+    old = version == 1
     for key, (kind, required, _) in SUMMARY_FIELDS.items():
         if key not in summary:
-            if old and key in ADDED_IN_V2:
+            if key in ADDED and isinstance(version, int) and version < ADDED[key][0]:
                 continue
             raise RunRecordError("summary key %r is missing" % key)
         value = summary[key]
@@ -190,8 +196,8 @@ def make_summary(**values):
     """A validated summary dict in schema order (numpy values converted, schema_version set)."""
     values = dict(values)
     values.setdefault("schema_version", SCHEMA_VERSION)
-    if values["schema_version"] != 1:
-        for key, default in ADDED_IN_V2.items():
+    for key, (since, default) in ADDED.items():
+        if values["schema_version"] >= since:
             values.setdefault(key, default)
     summary = collections.OrderedDict((k, _plain(values[k])) for k in SUMMARY_FIELDS if k in values)
     for k in values:

@@ -28,12 +28,17 @@ from ..probe.counting_noise import NoiseModel
 from ..probe.cps_filter import BatchedCpsKalman
 from ..probe.probe_model import ProbeParams
 from ..robot import kinematics as kin_mod
-from ..robot import psm_model
+from ..robot import dh_kinematics, psm_model
 from ..robot.batched_kinematics import BatchedPsmKinematics
 from ..robot.kinematics import PsmKinematics
+from ..robot.kinematics_check import compare_with_console
 from .markers import cone_half_angle
 from .outcomes import StartupError
 from .servo_stream import ticks_per_decision
+
+#: Joint vectors at which a given URDF is compared with ~instrument's DH chain.
+_CHECK_Q = (psm_model.HOME_JP, np.array([0.3, -0.2, 0.15, 0.5, 0.3, -0.4]),
+            np.array([-0.5, 0.4, 0.05, -1.0, -0.6, 0.7]))
 
 
 def _stderr_warning(text):
@@ -147,14 +152,26 @@ class RunSetup:
         _existing(kin_path, "the kinematics config (~kinematics_config)", "give an existing file or leave it "
                   "empty for config/kinematics.yaml")
         probe = cfg_mod.load_config(kin_path, {"probe": kin_mod.PROBE_SCHEMA})["probe"]
-        self.urdf_path = p["urdf"] or paths.package_file(*kin_mod.URDF_FILE)
-        _existing(self.urdf_path, "the PSM URDF (~urdf)", "regenerate the shipped one with `rosrun dvrk_radioguide "
-                  "generate_psm_urdf.py`, or give your URDF's path in ~urdf")
+        self.instrument = p["instrument"]
+        self.urdf_path = p["urdf"] or None  # None: the chain of the instrument's DH values
+        if self.urdf_path:
+            _existing(self.urdf_path, "the PSM URDF (~urdf)", "give your URDF's path in ~urdf, or leave it empty "
+                      "for the chain of ~instrument")
         try:
-            self.kdl = PsmKinematics(self.urdf_path, probe["xyz"], probe["rpy"])
+            self.kdl = PsmKinematics(self.urdf_path, probe["xyz"], probe["rpy"], instrument=self.instrument)
         except ValueError as exc:
             raise StartupError("the PSM URDF %s cannot be used: %s. Fix: regenerate it with `rosrun dvrk_radioguide "
                                "generate_psm_urdf.py`, or give a PSM URDF in ~urdf" % (self.urdf_path, exc))
+        if self.urdf_path:
+            # The batched kinematics follow ~instrument's DH values: a URDF of another chain would
+            # make the controller and the node's last gate disagree.
+            verdict = compare_with_console([(q, dh_kinematics.fk_dh(q, self.instrument)) for q in _CHECK_Q],
+                                           self.kdl.fk_jaw, "~urdf %s" % self.urdf_path)
+            if not verdict.ok:
+                raise StartupError("the URDF %s and ~instrument %s differ by %.1f mm at the jaw tip. Fix: the URDF "
+                                   "of that instrument (`rosrun dvrk_radioguide generate_psm_urdf.py`), or the "
+                                   "~instrument the URDF was made for" % (self.urdf_path, self.instrument,
+                                                                          1e3 * verdict.position_error_m))
         self.kin = BatchedPsmKinematics.from_kinematics(self.kdl, dtype=torch.float64, device="cpu")
         self.kalman = BatchedCpsKalman.from_config(1, noise=self.noise, like=torch.zeros(1, dtype=torch.float64))
         self.builder = ObservationBuilder(self.kin, self.kalman, dt=1.0 / self.rate)

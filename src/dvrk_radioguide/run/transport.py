@@ -128,6 +128,12 @@ class Arm(abc.ABC):
         """Ask the arm to stop where it is (CRTK ``hold``: ends a running move_jp)."""
 
     @abc.abstractmethod
+    def measured_cp(self, max_age=None, local=False):
+        """The console's jaw-tip pose (4, 4) of the last measured_cp (``local``: local/measured_cp,
+        the kinematic chain from the RCM without the arm's base frame); ``StaleData`` when there is
+        none or it arrived more than ``max_age`` s ago."""
+
+    @abc.abstractmethod
     def measured_jp(self, max_age=None):
         """Joint positions (6,) of the last accepted measured_js; ``StaleData`` when there is
         none or it arrived more than ``max_age`` s ago (saying why, with the last rejection)."""
