@@ -9,6 +9,7 @@ commands nothing; the run loads without ROS, and the ROS edge's arm client and t
 provide the run's interfaces.
 """
 import os
+import re
 import subprocess
 import sys
 
@@ -131,6 +132,33 @@ def test_each_prompt_asks_and_a_no_holds_the_arm(tmp_path, k):
     assert ("/gamma_probe_sim/target" in r.fake.params) == (k > 2)  # registered once its prompt had a yes
 
 
+def test_every_prompt_says_what_moves_how_far_and_how_to_stop_in_labelled_units(tmp_path):
+    r = Run(tmp_path, answers=["y"] * 7, register_target=True, max_steps=3, retract_mm=20)
+    r.go()
+    asked = dict(zip(PROMPTS + ["Retract"], r.operator.prompts))
+    for question in r.operator.prompts:
+        assert ("NOTHING MOVES" in question or "THE ARM MOVES" in question or "moves nothing" in question), question
+        assert "Ctrl+C" in question, question
+        assert not re.search(r"\[ *-?[0-9]", question), question  # no bare lists of numbers: values have units
+    assert "insertion 80.0 mm" in asked["Move PSM1 to the start pose"] and "deg" in asked["Move PSM1 to the start pose"]
+    assert re.search(r"to \([-0-9., ]+\) mm \([0-9.]+ mm away\)", asked["Move PSM1 to the start pose"])
+    assert "-0.0" not in " ".join(r.operator.prompts)
+    assert "insertion goes from 0.0 mm to 120.0 mm" in asked["Home PSM1?"]
+    assert re.search(r"Retract the probe 20.0 mm .* from \([-0-9., ]+\) mm to \([-0-9., ]+\) mm", r.operator.prompts[-1])
+
+
+@pytest.mark.parametrize("mode, phase, cap", [("scan", "phase I (scan)", 600), ("hybrid", "phase II (policy)", 150)])
+def test_the_start_prompt_gives_the_step_counter_s_caps(tmp_path, mode, phase, cap):
+    """The start prompt's "at most N" for a phase is the N of that phase's "step k/N" lines."""
+    r = Run(tmp_path, answers=["y"] * 4, mode=mode, retract_mm=0)
+    r.go()
+    start = [q for q in r.operator.prompts if "Start the localisation" in q][0]
+    counted = {int(m.group(1)) for line in r.lines if line.startswith("[" + phase)
+               for m in [re.search(r"step +\d+/(\d+)", line)] if m}
+    assert counted == {cap}
+    assert ("%s at most %d" % (phase.split(" (")[0], cap)) in start
+
+
 def test_touch_registration_writes_the_tip_to_the_parameter(tmp_path):
     r = Run(tmp_path, register_target=True, max_steps=2, retract_mm=0)
     assert r.go() == EXIT_NOT_LOCALIZED
@@ -155,7 +183,7 @@ def test_without_a_console_the_prompts_wait_for_remote_answers(tmp_path):
 def test_retract_asked_after_the_run_a_no_keeps_the_outcome(tmp_path):
     r = Run(tmp_path, answers=["y", "y", "y", "y", "n"], max_steps=3)
     assert r.go() == EXIT_NOT_LOCALIZED
-    assert "Retract the probe 20 mm" in r.operator.prompts[-1]
+    assert "Retract the probe 20.0 mm" in r.operator.prompts[-1]
     assert r.summary["outcome"] == "not_localized" and "step limit" in r.summary["abort_reason"]
     assert r.fake.fake_arm.commands[-1][1] == "servo_jp"  # no move_jp after the run
     assert any("retract not done (operator)" in line for line in r.lines)

@@ -42,7 +42,8 @@ from ..robot.kinematics import IKError
 from ..robot.kinematics_check import compare_with_console
 from .geometry import estimate_geometry, retract_pose
 from .markers import RunMarkers
-from .operator_console import OperatorAbort, Prompter, format_arm_state, format_step_line, format_summary
+from .operator_console import (OperatorAbort, Prompter, format_arm_state, format_joints, format_step_line,
+                               format_summary, format_vector_mm)
 from .outcomes import (EXIT_BAD_PARAMS, EXIT_LOCALIZED, EXIT_NOT_LOCALIZED, EXIT_OPERATOR, EXIT_ROBOT,
                        LocalizeError, RunAborted, StartupError)
 from .params import ParamError, read_params
@@ -88,6 +89,7 @@ class LocalizeRun:
         self.setup = s = setup
         self.transport = t = transport
         self.controller = s.controller
+        self.caps = step_caps(s, self.controller)
         self.envelope = s.envelope
         self.say = say
         self.wall_start = t.wall_time() - setup_s
@@ -167,6 +169,13 @@ class LocalizeRun:
                     break
                 t.sleep(FAULT_POLL_S)
         raise self._abort("%s (during %s)" % (reason, where), EXIT_ROBOT, kind)
+
+    def _steps_text(self):
+        """The step caps as the step counter shows them: 'up to 600 steps (60 s): phase I at most 600'."""
+        cap1, cap2, total = self.caps
+        phases = ", ".join("%s at most %d" % (name, cap) for name, cap in (("phase I", cap1), ("phase II", cap2))
+                           if cap > 0)
+        return "up to %d steps (%.0f s at %g Hz): %s" % (total, total / self.setup.rate, self.setup.rate, phases)
 
     def confirm(self, question):
         try:
@@ -320,7 +329,8 @@ class LocalizeRun:
                                   EXIT_BAD_PARAMS, "dry_run_not_ready")
         if state[0] != "ENABLED":
             self.set_status(state="confirm_enable")
-            self.confirm("Enable %s? Its motors power on where it stands (it does not move)." % arm_name)
+            self.confirm("Enable %s? NOTHING MOVES: its motors power on and hold the arm where it stands. "
+                         "Answer n or press Ctrl+C to stop here." % arm_name)
             if not self.arm.enable(timeout=10.0):
                 self._check_shutdown("the enable")
                 raise self._abort("%s did not become ENABLED: %s" % (
@@ -329,8 +339,10 @@ class LocalizeRun:
         self.check_kinematics()
         if not self.arm.is_homed():
             self.set_status(state="confirm_home")
-            self.confirm("Home %s? THE ARM MOVES to the home pose %s (insertion %.0f mm)."
-                         % (arm_name, psm_model.HOME_JP.tolist(), 1e3 * psm_model.HOME_JP[2]))
+            q = self.measured_q()
+            self.confirm("Home %s? THE ARM MOVES to the home pose (%s): the insertion goes from %.1f mm to %.1f mm. "
+                         "Ctrl+C during the homing sends hold." % (arm_name, format_joints(psm_model.HOME_JP),
+                                                                   1e3 * q[2], 1e3 * psm_model.HOME_JP[2]))
             self._watchdog("the homing", homed=False, data=False)
             self.set_status(state="homing")
             self._moving = True
@@ -384,12 +396,13 @@ class LocalizeRun:
     def register(self):
         name = self.setup.params["register_param"]
         self.set_status(state="confirm_register")
-        self.confirm("Touch registration: put the probe tip on the target now (move the arm with its clutch "
-                     "button), then answer y; nothing moves. The tip position is then recorded.")
+        self.confirm("Touch registration: put the probe tip on the target now (move the arm by hand with its clutch "
+                     "button), then answer y. The node moves nothing here; the tip position is recorded. Answer n "
+                     "or press Ctrl+C to stop.")
         tip, _ = self.tip_now()
         self.registered = tip
         self.transport.set_param(name, [float(v) for v in tip])
-        self.say("[localize] target registered at %s m (PSM base frame), set %s" % (np.round(tip, 4).tolist(), name))
+        self.say("[localize] target registered at %s (PSM base frame), set %s" % (format_vector_mm(tip), name))
 
     def move_to_start(self):
         s = self.setup
@@ -399,9 +412,10 @@ class LocalizeRun:
         tip, _ = s.kdl.probe_tip_axis(self.measured_q())
         start_tip, _ = s.kdl.probe_tip_axis(s.start_q)
         self.set_status(state="confirm_start_pose")
-        self.confirm("Move %s to the start pose %s with move_jp? THE ARM MOVES: the probe tip goes from %s to %s "
-                     "(%.0f mm)." % (s.arm_name, np.round(s.start_q, 3).tolist(), np.round(1e3 * tip, 1).tolist(),
-                                     np.round(1e3 * start_tip, 1).tolist(), 1e3 * np.linalg.norm(start_tip - tip)))
+        self.confirm("Move %s to the start pose (%s) with move_jp? THE ARM MOVES: the probe tip goes from %s to %s "
+                     "(%.1f mm away). Ctrl+C during the move sends hold." % (
+                         s.arm_name, format_joints(s.start_q), format_vector_mm(tip), format_vector_mm(start_tip),
+                         1e3 * np.linalg.norm(start_tip - tip)))
         self.set_status(state="moving_to_start")
         self._move(s.start_q, "the move to the start pose")
         error = np.abs(self.measured_q() - s.start_q)
@@ -417,12 +431,15 @@ class LocalizeRun:
         p = s.params
         self.set_status(state="confirm_run")
         if s.dry_run:
-            self.confirm("Start the DRY RUN (mode %s)? NOTHING MOVES: up to %d steps (%.0f s) are computed and their "
-                         "setpoints published on %s only." % (s.mode, s.max_steps, s.max_steps / s.rate,
-                                                              t.dry_run_topic))
+            self.confirm("Start the DRY RUN (mode %s)? NOTHING MOVES: %s are computed and their setpoints published "
+                         "on %s only. Ctrl+C stops it." % (s.mode, self._steps_text(), t.dry_run_topic))
         else:
-            self.confirm("Start the localisation (mode %s)? THE ARM MOVES ON ITS OWN for up to %d steps (%.0f s); "
-                         "Ctrl+C stops it and holds." % (s.mode, s.max_steps, s.max_steps / s.rate))
+            box = self.envelope.cfg
+            self.confirm("Start the localisation (mode %s)? THE ARM MOVES ON ITS OWN for %s: the probe tip at most "
+                         "%.1f mm per step, inside a box from %.0f mm above to %.0f mm below the start tip and %.0f mm "
+                         "to each side (config/safety.yaml). Ctrl+C stops it and holds." % (
+                             s.mode, self._steps_text(), 1e3 * box["max_tip_speed_m_s"] / s.rate,
+                             1e3 * box["box_above_m"], 1e3 * box["box_below_m"], 1e3 * box["box_side_m"]))
         self._watchdog("the start")
         reading = self.wait_reading(t.now(), "first reading at the start pose")
         q = self.measured_q()
@@ -435,8 +452,8 @@ class LocalizeRun:
         period = 1.0 / s.rate
         servo_period = 1.0 / s.servo_rate
         self.t_loc_start = t.now()
-        self.say("[localize] started at the probe tip %s mm, first reading %.2f cps" % (
-            np.round(1e3 * obs.tip[0].numpy(), 1).tolist(), reading.cps))
+        self.say("[localize] started at the probe tip %s, first reading %.2f cps" % (
+            format_vector_mm(obs.tip[0].numpy()), reading.cps))
         self._publish_observation(obs, None)
         outcome, reason = "not_localized", None
         pending = None  # the last observation's log, done while the next decision streams
@@ -541,7 +558,10 @@ class LocalizeRun:
             self.say("[localize] no retract: the safety envelope refuses it (%s)" % reason)
             return
         self.set_status(state="confirm_retract")
-        self.confirm("Retract the probe %.0f mm along its axis with move_jp? THE ARM MOVES." % (1e3 * s.retract_m))
+        self.confirm("Retract the probe %.1f mm back along its axis with move_jp? THE ARM MOVES: the probe tip goes "
+                     "from %s to %s. Ctrl+C during the move sends hold." % (
+                         1e3 * s.retract_m, format_vector_mm(goal[:3, 3] + s.retract_m * goal[:3, 2]),
+                         format_vector_mm(goal[:3, 3])))
         self.set_status(state="retracting")
         self._move(q_goal, "the retract")
         self.say("[localize] retracted %.0f mm; holding" % (1e3 * s.retract_m))
@@ -575,11 +595,10 @@ class LocalizeRun:
         row.update({"q%d" % i: q[i] for i in range(6)})
         self.steps.append(**row)
         self.markers.add_step(tip, axis, raw, phase == PHASE_SCAN)
-        own = getattr(self.controller, "max_steps" if phase == PHASE_SCAN else "max_phase2_steps", None)
         if phase == PHASE_SCAN:
-            k, of = step.phase1, min(s.max_phase1, s.max_steps, own or s.max_steps)
+            k, of = step.phase1, self.caps[0]
         else:
-            k, of = step.phase2, min(s.max_phase2, s.max_steps, own or s.max_steps)
+            k, of = step.phase2, self.caps[1]
         if step.moved % s.params["print_every"] == 0:
             self.say(format_step_line(PHASE_NAMES.get(phase, str(phase)), k, of, raw, filt, angle, distance))
         self.set_status(state="running", phase=PHASE_NAMES.get(phase, str(phase)), step=k, of=of, total=step.moved)
@@ -734,6 +753,20 @@ class LocalizeRun:
             fields.update(abort_kind=kind, t_abort=t_abort)
         self.set_status(**fields)
         return summary
+
+
+def step_caps(setup, controller):
+    """(phase I cap, phase II cap, total cap) in control steps: the protocol's caps (config/episodes.yaml,
+    ~max_steps) and the controller's own (scan mode's step cap, a policy mode's Phase II cap); 0
+    for a phase the mode does not run (scan has no Phase II, drl no Phase I)."""
+    s = setup
+    cap1 = min(s.max_phase1, s.max_steps, getattr(controller, "max_steps", None) or s.max_steps)
+    if getattr(controller, "use_scan", True) is False:
+        cap1 = 0
+    cap2 = 0
+    if hasattr(controller, "max_phase2_steps"):
+        cap2 = min(s.max_phase2, s.max_steps, controller.max_phase2_steps)
+    return cap1, cap2, min(s.max_steps, cap1 + cap2)
 
 
 def run_localization(private, use_sim_time, clock_step, make_transport, startup_failed=None, say=_print,

@@ -12,10 +12,13 @@ Without a console (stdin closed or not a terminal, as under roslaunch) and witho
 ``auto_confirm``, a prompt never reads stdin: it waits for an answer from ``remote()`` (the
 node's ``~confirm`` topic) or for shutdown, so the arm never moves on its own.
 """
+import math
 import os
 import select
 import sys
 import time
+
+from ..robot import psm_model
 
 YES = ("y", "yes")
 NO = ("n", "no")
@@ -155,8 +158,29 @@ def format_arm_state(arm, state):
     return "%s: %s, %s, %s" % (arm, name, "homed" if homed else "not homed", "busy" if busy else "idle")
 
 
+def _mm(value_m):
+    # round first, then + 0.0, so that a tiny negative number prints as 0.0, not -0.0
+    return "%.1f" % (round(1e3 * float(value_m), 1) + 0.0)
+
+
 def format_vector_mm(v):
-    return "-" if v is None else "(%s) mm" % ", ".join("%.1f" % (1e3 * float(x)) for x in v)
+    """A position (m) as '(x, y, z) mm', one decimal."""
+    return "-" if v is None else "(%s) mm" % ", ".join(_mm(x) for x in v)
+
+
+#: How the console names the joints (dVRK order).
+JOINT_LABELS = ("yaw", "pitch", "insertion", "roll", "wrist pitch", "wrist yaw")
+
+
+def format_joints(q):
+    """Joint values with their units: 'yaw 0.0 deg, pitch 0.0 deg, insertion 80.0 mm, ...'."""
+    parts = []
+    for label, kind, value in zip(JOINT_LABELS, psm_model.JOINT_TYPES, q):
+        if kind == psm_model.PRISMATIC:
+            parts.append("%s %s mm" % (label, _mm(value)))
+        else:
+            parts.append("%s %.1f deg" % (label, round(math.degrees(float(value)), 1) + 0.0))
+    return ", ".join(parts)
 
 
 def format_summary(summary, record_dir=None):
