@@ -93,9 +93,11 @@ class RunProtocol:
 
     # -- noise ----------------------------------------------------------------------------
     def noise_setting(self, name, activity_scale=None, background_scale=None, dwell_s=None,
-                      sigma_abs=None, sigma_rel=None):
+                      sigma_abs=None, sigma_rel=None, probe_config=None):
         """The named noise setting (``paper`` or ``poisson``), with optional overrides
-        (``sigma_abs``/``sigma_rel``: the paper-like Gaussian's size, default config/probe.yaml)."""
+        (``sigma_abs``/``sigma_rel``: the paper-like Gaussian's size); the probe model and the
+        noise's defaults from ``probe_config`` (default config/probe.yaml: a calibrated probe's
+        file, e.g. from calibrate_probe.py)."""
         if name not in NOISE_NAMES:
             raise ProtocolError("noise setting %r is not one of %s" % (name, list(NOISE_NAMES)))
         section = dict(self.sections["noise_" + name])
@@ -103,11 +105,11 @@ class RunProtocol:
                            ("dwell_s", dwell_s)):
             if value is not None:
                 section[key] = _NOISE_SECTION[key].check("--%s" % key.replace("_", "-"), value)
-        base = NoiseModel.from_config()
+        base = NoiseModel.from_config(probe_config)
         noise = NoiseModel(name, dwell_s=section["dwell_s"],
                            sigma_abs=base.sigma_abs if sigma_abs is None else sigma_abs,
                            sigma_rel=base.sigma_rel if sigma_rel is None else sigma_rel)
-        params = ProbeParams.from_config().replace(activity_scale=section["activity_scale"],
+        params = ProbeParams.from_config(probe_config).replace(activity_scale=section["activity_scale"],
                                                    background_scale=section["background_scale"])
         return NoiseSetting(name, params, noise, section["activity_scale"], section["background_scale"],
                             section["dwell_s"])

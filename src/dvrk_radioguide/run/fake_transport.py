@@ -357,7 +357,7 @@ class FakeTransport(Transport):
     def __init__(self, target, arm_name="PSM1", guard=None, commands=True, arm_state="disabled",
                  arm_present=True, probe_present=True, mock_rate=100.0, probe_rate=10.0, probe_phase_s=0.005,
                  noise=None, seed=0, initial_jp=None, start_time=1000.0, reading_topic="/gamma_probe/reading",
-                 instrument=psm_model.DEFAULT_INSTRUMENT):
+                 instrument=psm_model.DEFAULT_INSTRUMENT, probe_params=None):
         self.t = float(start_time)
         self.t0 = self.t
         self.tick_s = 1.0 / mock_rate
@@ -384,7 +384,9 @@ class FakeTransport(Transport):
         # The console's kinematics: its measured_cp and the probe's true pose follow its instrument.
         self.kinematics = PsmKinematics.from_config(instrument=instrument)
         base = NoiseModel.from_config()
-        self.probe = SimulatedProbe(self.kinematics.probe_transform, ProbeParams.from_config(),
+        # The simulated probe: config/probe.yaml's, or a probe of other parameters (``probe_params``).
+        self.probe = SimulatedProbe(self.kinematics.probe_transform,
+                                    ProbeParams.from_config() if probe_params is None else probe_params,
                                     NoiseModel(noise or base.kind, dwell_s=self.probe_s, sigma_abs=base.sigma_abs,
                                                sigma_rel=base.sigma_rel), seed=seed)
         self.inbox = ReadingInbox()

@@ -85,6 +85,9 @@ class LocalizeRun:
     wall duration). Creates the record folder (and opens the bag in it) and connects the transport.
     """
 
+    #: The record folder's name after its time stamp (None: the mode's name).
+    record_name = None
+
     def __init__(self, setup, transport, say=_print, input_fn=None, console=None, setup_s=0.0):
         self.setup = s = setup
         self.transport = t = transport
@@ -95,7 +98,7 @@ class LocalizeRun:
         self.wall_start = t.wall_time() - setup_s
         self.started_at = time.strftime("%Y-%m-%dT%H:%M:%S")
         # Record folder first: everything after this leaves a record.
-        self.record_dir = new_record_dir(s.record_base, s.mode)
+        self.record_dir = new_record_dir(s.record_base, self.record_name or s.mode)
         self.bag_file = "run.bag" if s.params["bag"] else None
         if self.bag_file:
             t.open_bag(os.path.join(self.record_dir, self.bag_file))
@@ -618,12 +621,7 @@ class LocalizeRun:
         self.t_start = t.now()
         code, outcome, reason, kind, t_abort = EXIT_ROBOT, "aborted", "the run did not start", "internal", None
         try:
-            self.check_connections()
-            self.enable_and_home()
-            if self.setup.params["register_target"]:
-                self.register()
-            self.move_to_start()
-            outcome, reason = self.localize()
+            outcome, reason = self.body()
             code = EXIT_LOCALIZED if outcome == "localized" else EXIT_NOT_LOCALIZED
             kind = None
         except RunAborted as exc:
@@ -668,6 +666,15 @@ class LocalizeRun:
                 self.say("[localize] retract not done: Ctrl+C")
         t.close_bag()
         return code
+
+    def body(self):
+        """The run between its set-up and its record: (outcome, reason); RunAborted on any doubt."""
+        self.check_connections()
+        self.enable_and_home()
+        if self.setup.params["register_target"]:
+            self.register()
+        self.move_to_start()
+        return self.localize()
 
     def _hold_at_shutdown(self):
         """The shutdown hook: a move_jp in progress is held while the arm can still be commanded."""
@@ -738,7 +745,9 @@ class LocalizeRun:
             cycle_period=period_stats(self.decision_times),
             decision_time=None if dms.size == 0 else {"mean": float(dms.mean()), "p99": float(np.percentile(dms, 99)),
                                                        "max": float(dms.max())},
-            safety=safety, rejected_js=rejected, kinematics_check=self.kinematics_check, files=files)
+            safety=safety, rejected_js=rejected, kinematics_check=self.kinematics_check,
+            probe_config_path=s.probe_config, probe_config_sha256=file_sha256(s.probe_config), instrument=s.instrument,
+            files=files)
         self.steps.write_csv(os.path.join(self.record_dir, "steps.csv"))
         write_summary(self.record_dir, summary)
         try:
@@ -770,28 +779,30 @@ def step_caps(setup, controller):
 
 
 def run_localization(private, use_sim_time, clock_step, make_transport, startup_failed=None, say=_print,
-                     input_fn=None, console=None, warn=None):
+                     input_fn=None, console=None, warn=None, read=read_params, run_class=LocalizeRun,
+                     name="hybrid_localize"):
     """The node from its private parameters to its exit code.
 
     ``private``: the private parameters (a dict); ``clock_step``: the simulated clock's step (s).
     ``make_transport(setup)`` gives the run's ``Transport``. Bad parameters or files: one line on
     stderr naming the problem and its fix, ``startup_failed(message)`` (the ROS edge publishes
     the status), exit 2, before any transport is made. Ctrl+C during start-up: exit 3.
+    ``read``/``run_class``/``name``: another run on the same flow (the probe calibration).
     """
     transport = None
     try:
-        params = read_params(private, use_sim_time, float(clock_step))
+        params = read(private, use_sim_time, float(clock_step))
         started = time.monotonic()
         setup = RunSetup(params) if warn is None else RunSetup(params, warn)
         transport = make_transport(setup)
-        run = LocalizeRun(setup, transport, say=say, input_fn=input_fn, console=console,
-                          setup_s=time.monotonic() - started)
+        run = run_class(setup, transport, say=say, input_fn=input_fn, console=console,
+                        setup_s=time.monotonic() - started)
     except (StartupError, ParamError, ValueError, OSError) as exc:
         # ConfigError, PolicyError, ControllerError... name the file and key
         if transport is not None:
             transport.close_bag()
         message = startup_message(exc)
-        sys.stderr.write("hybrid_localize: cannot start: %s\n" % message)
+        sys.stderr.write("%s: cannot start: %s\n" % (name, message))
         sys.stderr.flush()
         if startup_failed is not None:
             startup_failed(message)
@@ -799,7 +810,7 @@ def run_localization(private, use_sim_time, clock_step, make_transport, startup_
     except KeyboardInterrupt:
         if transport is not None:
             transport.close_bag()
-        sys.stderr.write("hybrid_localize: Ctrl+C during start-up; nothing was commanded\n")
+        sys.stderr.write("%s: Ctrl+C during start-up; nothing was commanded\n" % name)
         return EXIT_OPERATOR
     try:
         return run.run()

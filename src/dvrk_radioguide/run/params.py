@@ -61,6 +61,8 @@ PARAMS = collections.OrderedDict([
                              "has")),
     ("urdf", Field(str, "", "PSM URDF (default: the chain of ~instrument; urdf/psm_prograsp_probe.urdf for the "
                             "ProGrasp 420093)")),
+    ("probe_config", Field(str, "", "the probe's model, noise and filter (default config/probe.yaml; a file written "
+                                    "by calibrate_probe.py)")),
     ("noise", Field(str, "", "the controller's belief about the probe noise: paper, poisson or none "
                              "(empty: config/probe.yaml's)", choices=("", "paper", "poisson", "none"),
                     fix="_noise:=poisson (honest for a real probe), paper or none")),

@@ -62,6 +62,9 @@ SUMMARY_FIELDS = collections.OrderedDict([
                                "gate), setpoints_checked (per servo_jp), controller_ok/clipped/refused")),
     ("rejected_js", ("dict", False, "measured_js samples rejected by the node, by reason (non_finite, "
                                     "wrong_length, bad_names, time_backwards), and rejected_cp")),
+    ("probe_config_path", ("str", False, "probe model file the controller believed (~probe_config)")),
+    ("probe_config_sha256", ("str", False, "SHA-256 of that file")),
+    ("instrument", ("str", False, "the instrument the kinematics were built for (~instrument)")),
     ("kinematics_check", ("dict", False, "start-up check of our FK against the console's local/measured_cp: "
                                          "instrument, samples, position_error_mm, rotation_error_deg, ok")),
     ("files", ("dict", True, "files of this record: bag, steps, report (names in the folder)")),
@@ -70,7 +73,8 @@ SUMMARY_FIELDS = collections.OrderedDict([
 #: Keys added after schema version 1: key -> (the version that added it, its default). An older
 #: summary (a record written before) may lack them.
 ADDED = {"abort_kind": (2, None), "t_abort": (2, None), "t_last_command": (2, None), "dry_run": (2, False),
-         "safety": (2, None), "rejected_js": (2, None), "kinematics_check": (3, None)}
+         "safety": (2, None), "rejected_js": (2, None), "kinematics_check": (3, None), "probe_config_path": (3, None),
+         "probe_config_sha256": (3, None), "instrument": (3, None)}
 
 #: ``abort_kind`` codes: kind -> meaning (docs/localize_node.md, "Faults and aborts").
 ABORT_KINDS = collections.OrderedDict([

@@ -108,15 +108,19 @@ class RunSetup:
         self.max_phase2 = run_protocol.max_phase2_steps
         self.max_steps = p["max_steps"] if p["max_steps"] > 0 else self.max_phase1 + self.max_phase2
 
-        # The controller's belief about the probe: the evaluation's noise settings by name.
-        noise_name = p["noise"] or NoiseModel.from_config().kind
+        # The controller's belief about the probe: the evaluation's noise settings by name, on the
+        # probe's own file (~probe_config: a calibrated probe) or config/probe.yaml.
+        self.probe_config = p["probe_config"] or paths.config_file("probe.yaml")
+        _existing(self.probe_config, "the probe config (~probe_config)", "give the file calibrate_probe.py wrote, "
+                  "or leave it empty for config/probe.yaml")
+        noise_name = p["noise"] or NoiseModel.from_config(self.probe_config).kind
         act, bg = p["activity_scale"], p["background_scale"]
         if noise_name in protocol.NOISE_NAMES:
-            setting = run_protocol.noise_setting(noise_name, act, bg, None)
+            setting = run_protocol.noise_setting(noise_name, act, bg, None, probe_config=self.probe_config)
             self.probe_params, self.noise = setting.params, setting.noise
         else:
             self.noise = NoiseModel("none")
-            self.probe_params = ProbeParams.from_config()
+            self.probe_params = ProbeParams.from_config(self.probe_config)
             if act is not None or bg is not None:
                 self.probe_params = self.probe_params.replace(
                     activity_scale=float(act if act is not None else self.probe_params.activity_scale),
@@ -173,7 +177,8 @@ class RunSetup:
                                    "~instrument the URDF was made for" % (self.urdf_path, self.instrument,
                                                                           1e3 * verdict.position_error_m))
         self.kin = BatchedPsmKinematics.from_kinematics(self.kdl, dtype=torch.float64, device="cpu")
-        self.kalman = BatchedCpsKalman.from_config(1, noise=self.noise, like=torch.zeros(1, dtype=torch.float64))
+        self.kalman = BatchedCpsKalman.from_config(1, self.probe_config, noise=self.noise,
+                                                   like=torch.zeros(1, dtype=torch.float64))
         self.builder = ObservationBuilder(self.kin, self.kalman, dt=1.0 / self.rate)
         self.controller = make_controller(self.mode, 1, self.kin, self.probe_params, self.noise, config=config,
                                           device="cpu", safety=safety_section, control_period_s=1.0 / self.rate)
