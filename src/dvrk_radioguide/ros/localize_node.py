@@ -296,7 +296,7 @@ class RosTransport(Transport):
         rospy.logerr("hybrid_localize: %s" % text)
 
 
-def _startup_failed(message):
+def startup_failed(message):
     """The latched ~status (kind startup) for whoever watches (the node then exits 2)."""
     try:
         pub = node_publishers(rospy.Publisher, False, names=("status",))["status"]
@@ -313,7 +313,7 @@ def main():
     rospy.init_node("hybrid_localize")
     code = run_localization(rospy.get_param("~", {}), bool(rospy.get_param("/use_sim_time", False)),
                             rospy.get_param("/sim_clock/step", 0.005), RosTransport.for_setup,
-                            startup_failed=_startup_failed,
+                            startup_failed=startup_failed,
                             warn=lambda text: rospy.logwarn("hybrid_localize: %s" % text))
     rospy.signal_shutdown("hybrid_localize finished")
     raise SystemExit(code)

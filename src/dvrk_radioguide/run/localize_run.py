@@ -87,6 +87,8 @@ class LocalizeRun:
 
     #: The record folder's name after its time stamp (None: the mode's name).
     record_name = None
+    #: Whether the record has the localisation's step log and report (steps.csv, report.png).
+    step_record = True
 
     def __init__(self, setup, transport, say=_print, input_fn=None, console=None, setup_s=0.0):
         self.setup = s = setup
@@ -718,7 +720,8 @@ class LocalizeRun:
             source = self.controller.estimate.source[0].detach().cpu().numpy().astype(float).tolist()
             sigma = float(self.controller.estimate.sigma_mm[0])
             sigma = sigma if math.isfinite(sigma) else None
-        files = {"steps": "steps.csv", "report": "report.png", "bag": self.bag_file}
+        files = {"steps": "steps.csv" if self.step_record else None,
+                 "report": "report.png" if self.step_record else None, "bag": self.bag_file}
         now = t.now()
         dms = np.asarray(self.decision_ms, dtype=float)
         safety = dict(self.node_counts)
@@ -748,13 +751,14 @@ class LocalizeRun:
             safety=safety, rejected_js=rejected, kinematics_check=self.kinematics_check,
             probe_config_path=s.probe_config, probe_config_sha256=file_sha256(s.probe_config), instrument=s.instrument,
             files=files)
-        self.steps.write_csv(os.path.join(self.record_dir, "steps.csv"))
         write_summary(self.record_dir, summary)
-        try:
-            rounds = self.controller.scanner.rounds(0) if hasattr(self.controller, "scanner") else []
-            write_report(os.path.join(self.record_dir, "report.png"), self.steps.arrays(), rounds, summary)
-        except Exception as exc:  # a plot must never hide the summary
-            t.log_warning("report.png not written: %s" % exc)
+        if self.step_record:
+            self.steps.write_csv(os.path.join(self.record_dir, "steps.csv"))
+            try:
+                rounds = self.controller.scanner.rounds(0) if hasattr(self.controller, "scanner") else []
+                write_report(os.path.join(self.record_dir, "report.png"), self.steps.arrays(), rounds, summary)
+            except Exception as exc:  # a plot must never hide the summary
+                t.log_warning("report.png not written: %s" % exc)
         fields = dict(state=outcome, phase=PHASE_NAMES[PHASE_DONE], total=self.moved, record=self.record_dir)
         if outcome != "localized":
             fields.update(reason=reason)
