@@ -17,6 +17,12 @@ import sys
 import time
 
 import numpy as np
+import rosgraph
+import rospy
+
+from ..sim import episodes
+from ..sim.evaluation import EpisodeResults, evaluate, format_table, score
+from .stack_episodes import StackEpisodes
 
 
 def _build_parser():
@@ -49,8 +55,6 @@ def _node_params(items):
 
 
 def _results(scores, targets):
-    from ..sim.evaluation import EpisodeResults
-
     def col(name, dtype):
         return np.array([s[name] for s in scores], dtype=dtype)
 
@@ -65,8 +69,6 @@ def _results(scores, targets):
 
 def main(argv=None, print_fn=print):
     args = _build_parser().parse_args(argv)
-    from ..sim import episodes
-    from ..sim.evaluation import evaluate, format_table, score
 
     os.makedirs(args.out, exist_ok=True)
     setup = episodes.EpisodeSetup.from_config()
@@ -84,15 +86,9 @@ def main(argv=None, print_fn=print):
     scores = []
     t0 = time.time()
     try:
-        import rospy
-
-        from .stack_episodes import StackEpisodes
-
         deadline = time.time() + 60
         while True:
             try:
-                import rosgraph
-
                 if rosgraph.Master("/ros_evaluate").is_online() and rospy.get_param("/use_sim_time", False) is True:
                     break
             except Exception:
