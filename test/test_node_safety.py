@@ -1,6 +1,7 @@
 """The robot node's fail-closed pieces, without ROS: measured_js validation, the watchdog run
-before every command, the arm-name and namespace rules, the private-parameter check (start-up
-errors, exit 2), the v2 run-record keys of an abort, and the interruptible console read."""
+before every command, the arm-name and namespace rules (the arm client's publishers under
+/<arm>/, the node's own ones private), the private-parameter check (start-up errors, exit 2),
+the v2 run-record keys of an abort, and the interruptible console read."""
 import ast
 import json
 import os
@@ -11,8 +12,8 @@ import pytest
 from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.config import ConfigError
 from dvrk_radioguide.run.params import PARAMS, ParamError, read_params
-from dvrk_radioguide.run.localize_tools import (ARM_COMMAND_TOPICS, JointStateValidator, LocalizeError, arm_topic,
-                                            check_arm_name, watchdog)
+from dvrk_radioguide.robot.arm_namespace import ARM_COMMAND_TOPICS, ArmNameError, arm_topic, check_arm_name
+from dvrk_radioguide.run.watchdog import JointStateValidator, watchdog
 from dvrk_radioguide.run.operator_console import read_line
 from dvrk_radioguide.run.run_record import ABORT_KINDS, RunRecordError, make_summary, validate_summary
 
@@ -58,8 +59,27 @@ def test_validator_time_backwards_is_rejected_and_not_stored():
         q, rej = v.check(NAMES, Q, 4.99 - 0.01 * k)
         assert q is None and rej[0] == "time_backwards"
     assert v.last_stamp == 5.0 and v.consecutive == 3 and v.counts["time_backwards"] == 3
-    assert v.check(NAMES, Q, 5.0)[1] is None  # an equal stamp is accepted: the streak ends
+    assert v.check(NAMES, Q, 5.0) == (None, None)  # an equal stamp is a repeat: no new sample
+    assert v.consecutive == 3 and v.accepted == 1
+    assert v.check(NAMES, Q, 5.01)[1] is None  # a newer one is accepted: the streak ends
     assert v.consecutive == 0 and v.counts["time_backwards"] == 3
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.4e-6, -0.4e-6, 0.99e-6, -0.99e-6])
+def test_validator_a_repeated_stamp_is_no_new_sample(offset):
+    """The dVRK bridge restamps a state it publishes twice within rounding, either way."""
+    v = JointStateValidator()
+    assert v.check(NAMES, Q, 5.0)[1] is None
+    assert v.check(NAMES, Q, 5.0 + offset) == (None, None)
+    assert v.repeats == 1 and v.accepted == 1 and v.consecutive == 0 and sum(v.counts.values()) == 0
+    assert v.last_stamp == 5.0
+
+
+def test_validator_a_real_step_back_is_still_refused():
+    v = JointStateValidator()
+    assert v.check(NAMES, Q, 5.0)[1] is None
+    q, rej = v.check(NAMES, Q, 5.0 - 2e-6)
+    assert q is None and rej[0] == "time_backwards" and v.repeats == 0
 
 
 # -- the watchdog -------------------------------------------------------------------------------
@@ -131,7 +151,7 @@ def test_arm_names_accepted(name):
 
 @pytest.mark.parametrize("name", ["", "PSM1/x", "../PSM2", "1PSM", "PSM 1", "PSM1;rm", "~PSM1"])
 def test_arm_names_refused_with_the_fix(name):
-    with pytest.raises(LocalizeError, match="PSM1, PSM2 or PSM3"):
+    with pytest.raises(ArmNameError, match="PSM1, PSM2 or PSM3"):
         check_arm_name(name)
 
 
@@ -139,7 +159,7 @@ def test_every_command_topic_is_under_the_arm():
     for arm in ("PSM1", "PSM2", "PSM3"):
         for name in ARM_COMMAND_TOPICS:
             assert arm_topic(arm, name) == "/%s/%s" % (arm, name)
-    with pytest.raises(LocalizeError):
+    with pytest.raises(ArmNameError):
         arm_topic("PSM1", "../PSM2/servo_jp")
 
 
@@ -160,11 +180,21 @@ def test_arm_client_publishes_only_through_arm_topic():
 
 
 def test_localize_node_publishes_only_private_topics():
-    calls = list(_publisher_calls(os.path.join(SRC, "ros", "localize_node.py")))
-    assert calls
-    for call in calls:
-        first = call.args[0]
-        assert isinstance(first, ast.Constant) and first.value.startswith("~"), ast.dump(first)
+    # The ROS edge makes every publisher of its own through node_publishers (rospy.Publisher as
+    # ``make``): all of them private, the dry-run stream only in a dry run.
+    from dvrk_radioguide.ros.localize_node import node_publishers
+
+    for dry_run in (False, True):
+        made = []
+        pubs = node_publishers(lambda name, kind, **kw: made.append((name, kind, kw)) or name, dry_run)
+        names = [name for name, _, _ in made]
+        assert names and all(name.startswith("~") and ".." not in name for name in names), names
+        assert ("~dry_run/servo_jp" in names) == dry_run
+        assert set(pubs) == {name[1:] for name in names}
+        assert {"~status", "~cps_raw", "~cps_filtered", "~estimated_source", "~markers"} <= set(names)
+    made = []
+    node_publishers(lambda name, kind, **kw: made.append(name), True, names=("status",))
+    assert made == ["~status"]
 
 
 # -- start-up parameters --------------------------------------------------------------------------
@@ -227,7 +257,7 @@ def _summary(**over):
 
 def test_abort_summary_keys():
     s = _summary()
-    assert s["schema_version"] == 2 and s["abort_kind"] == "stale_js" and s["t_last_command"] < s["t_abort"]
+    assert s["schema_version"] == 3 and s["abort_kind"] == "stale_js" and s["t_last_command"] < s["t_abort"]
     with pytest.raises(RunRecordError, match="abort_kind"):
         _summary(abort_kind=None)
     with pytest.raises(RunRecordError, match="abort_kind"):
@@ -243,6 +273,14 @@ def test_abort_summary_keys():
     old["schema_version"] = 2
     with pytest.raises(RunRecordError, match="missing"):
         validate_summary(old)
+    # A version-2 record (before the start-up kinematics check) reads without that key only.
+    v2 = json.loads(json.dumps(ok))
+    del v2["kinematics_check"]
+    v2["schema_version"] = 2
+    validate_summary(v2)
+    v2["schema_version"] = 3
+    with pytest.raises(RunRecordError, match="kinematics_check"):
+        validate_summary(v2)
 
 
 # -- the console read that Ctrl+C can interrupt -----------------------------------------------------

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from .. import paths
-from ..config import Field, load_config
+from ..config import Field, load_config, validate_section
 from ..robot import psm_model
 
 CONFIG_NAME = "safety.yaml"
@@ -55,12 +55,10 @@ def load_safety_config(path=None):
 Verdict = collections.namedtuple("Verdict", "status reason")
 
 
-class SafetyEnvelope(object):
+class SafetyEnvelope:
     """Joint limits with a margin, per-cycle step limits, tip speed and a Cartesian box."""
 
     def __init__(self, kinematics, section=None, control_period_s=0.1):
-        from ..config import validate_section
-
         self.cfg = validate_section(section, SAFETY_SCHEMA, "safety.yaml: envelope")
         if not control_period_s > 0:
             raise ValueError("control_period_s must be > 0, got %r" % (control_period_s,))
@@ -206,7 +204,7 @@ STATUS_OK, STATUS_CLIPPED, STATUS_REFUSED = 0, 1, 2
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_CLIPPED: "clipped", STATUS_REFUSED: "refused"}
 
 
-class BatchedSafetyEnvelope(object):
+class BatchedSafetyEnvelope:
     """``SafetyEnvelope``'s rules for N arms at once, in torch (the controllers' side).
 
     ``filter(q_current, q_command, q_hold)`` returns ``(q_out, status)``: a refused arm gets
@@ -216,8 +214,6 @@ class BatchedSafetyEnvelope(object):
     HALVINGS = 40
 
     def __init__(self, kinematics, n, section=None, control_period_s=0.1):
-        from ..config import validate_section
-
         self.cfg = validate_section(section, SAFETY_SCHEMA, "safety.yaml: envelope")
         if not control_period_s > 0:
             raise ValueError("control_period_s must be > 0, got %r" % (control_period_s,))

@@ -15,7 +15,7 @@ process's turns and ``home``'s settling time counts simulated seconds.
 
 Fail-closed pieces the localisation node relies on:
 
-- every ``measured_js`` sample is checked (``localize_tools.JointStateValidator``: finite, six
+- every ``measured_js`` sample is checked (``run.watchdog.JointStateValidator``: finite, six
   positions, the PSM's names, stamps not going backwards); a rejected one is counted with its
   reason and never becomes the latest; ``measured_cp`` samples must be finite;
 - ``commands=False`` (the node's ``~dry_run``) creates no command publisher at all: every
@@ -38,25 +38,11 @@ from std_msgs.msg import String
 from std_msgs.msg import Empty
 
 from ..robot import psm_model
-from ..run.localize_tools import JointStateValidator, arm_topic, check_arm_name
+from ..robot.arm_namespace import arm_topic, check_arm_name
+from ..run.transport import CommandRefused, CommandsDisabled, StaleData  # noqa: F401 - this client raises them
+from ..run.watchdog import JointStateValidator
 from . import lockstep
 from .crtk import OperatingState, StringStamped
-
-
-class StaleData(RuntimeError):
-    """A measurement is missing or older than the caller accepts."""
-
-
-class CommandsDisabled(RuntimeError):
-    """A command was asked of a client made with ``commands=False`` (a dry run): nothing was sent."""
-
-
-class CommandRefused(RuntimeError):
-    """The ``guard`` refused a setpoint: nothing was sent. ``reason`` says why."""
-
-    def __init__(self, reason):
-        super(CommandRefused, self).__init__(reason)
-        self.reason = reason
 
 
 def pose_to_matrix(pose):
@@ -99,7 +85,7 @@ class ArmClient(object):
     """One arm (``PSM1``...) of a dVRK 2.2 console, or of the mock PSM."""
 
     def __init__(self, arm="PSM1", expected_interval=0.01, on_command=None, cartesian=True, commands=True,
-                 guard=None, measured_cp=None, on_measured_js=None, setpoint_js=True):
+                 guard=None, measured_cp=None, on_measured_js=None, setpoint_js=True, local_cp=None):
         self.arm = check_arm_name(arm)
         #: Called as ``on_measured_js(msg)`` with every measured_js message, good or rejected (e.g.
         #: to record it), so a client needs no second subscription to a 1 kHz topic.
@@ -151,7 +137,9 @@ class ArmClient(object):
             self._subs.append(rospy.Subscriber(ns + "setpoint_js", JointState, self._keep("setpoint_js"), queue_size=5))
         if cartesian or measured_cp:  # measured_cp only: ``cartesian=False, measured_cp=True``
             self._subs.append(rospy.Subscriber(ns + "measured_cp", PoseStamped, self._on_measured_cp, queue_size=5))
-        if cartesian:  # ``cartesian=False`` saves the 100 Hz local/measured_cp for a joint-space client
+        # ``cartesian=False`` saves the 100 Hz local/measured_cp for a joint-space client;
+        # ``local_cp=True`` keeps it (the start-up check of the kinematics compares with it).
+        if cartesian or local_cp:
             self._subs.append(rospy.Subscriber(ns + "local/measured_cp", PoseStamped, self._keep("local/measured_cp"),
                                                queue_size=5))
 
@@ -176,8 +164,8 @@ class ArmClient(object):
 
     def _on_measured_js(self, msg):
         with self._lock:
-            q, rejection = self.js_validator.check(msg.name, msg.position, msg.header.stamp.to_sec())
-            if rejection is None:
+            q, _ = self.js_validator.check(msg.name, msg.position, msg.header.stamp.to_sec())
+            if q is not None:  # rejected samples and repeats never become the latest
                 latest = self._latest.setdefault("measured_js", _Latest())
                 latest.msg, latest.received, latest.q = msg, rospy.get_rostime(), q
                 latest.count += 1
@@ -241,6 +229,7 @@ class ArmClient(object):
             out = dict(self.js_validator.counts)
             out["rejected_cp"] = self.rejected_cp
             out["accepted_js"] = self.js_validator.accepted
+            out["repeated_js"] = self.js_validator.repeats
             return out
 
     def _on_state(self, msg):

@@ -20,6 +20,13 @@ import sys
 import time
 
 import numpy as np
+import rosgraph
+import rospy
+
+from ..sim import episodes
+from ..sim.evaluation import EpisodeResults, evaluate, format_table, score
+from . import lockstep
+from .stack_episodes import StackEpisodes
 
 
 def _build_parser():
@@ -55,8 +62,6 @@ def _node_params(items):
 
 
 def _results(scores, targets):
-    from ..sim.evaluation import EpisodeResults
-
     def col(name, dtype):
         return np.array([s[name] for s in scores], dtype=dtype)
 
@@ -73,8 +78,6 @@ def main(argv=None, print_fn=print):
     parser = _build_parser()
     args = parser.parse_args(argv)
     args.speed_is_default = args.speed == parser.get_default("speed")
-    from ..sim import episodes
-    from ..sim.evaluation import evaluate, format_table, score
 
     os.makedirs(args.out, exist_ok=True)
     setup = episodes.EpisodeSetup.from_config()
@@ -95,15 +98,9 @@ def main(argv=None, print_fn=print):
     scores = []
     t0 = time.time()
     try:
-        import rospy
-
-        from .stack_episodes import StackEpisodes
-
         deadline = time.time() + 60
         while True:
             try:
-                import rosgraph
-
                 if rosgraph.Master("/ros_evaluate").is_online() and rospy.get_param("/use_sim_time", False) is True:
                     break
             except Exception:
@@ -112,8 +109,6 @@ def main(argv=None, print_fn=print):
                 raise RuntimeError("the simulated stack did not come up (see %s)" % stack_log.name)
             time.sleep(0.5)
         rospy.init_node("ros_evaluate", disable_signals=True)
-        from . import lockstep
-
         lockstep.join(lockstep.OBSERVERS)  # sees each tick after the node, holds the clock between episodes
         runner = StackEpisodes(args.mode, os.path.join(args.out, "records"),
                                node_params=dict(_node_params(args.node_param), noise=args.noise),
