@@ -60,6 +60,13 @@ import json
 import socket
 import threading
 import time
+import warnings
+
+import rosgraph
+import rospy
+from rosgraph_msgs.msg import Clock
+from rospy import topics
+from std_msgs.msg import String
 
 PHYSICS, SENSORS, CONTROL, OBSERVERS = 0, 1, 2, 3
 #: Settle rounds of one turn at most: an exchange that goes on for longer (a participant that
@@ -253,7 +260,6 @@ class _Wall(object):
     phase = CONTROL
 
     def sleep_until(self, t):
-        import rospy
 
         remaining = t - rospy.get_rostime().to_sec()
         if remaining > 0:
@@ -297,9 +303,6 @@ class Participant(object):
     active = True
 
     def __init__(self, name, phase):
-        import rospy
-        from rosgraph_msgs.msg import Clock
-        from std_msgs.msg import String
 
         self._rospy = rospy
         self._String = String
@@ -497,8 +500,6 @@ class Participant(object):
         message (or ``latch_timeout`` passed: a latched topic may have none yet). Connections come
         up on the wall clock; a message that arrived a tick early or late with the machine's speed
         would change what follows."""
-        from rospy import topics
-        import rosgraph
 
         subs = dict(topics.get_topic_manager().subs)
         key = (frozenset(subs), self._membership)
@@ -598,9 +599,6 @@ def _acquire(cond, saved):
 def _make_publisher(topic, kind, latch=False):
     """A publisher that writes in the caller's thread (no queue thread: less latency, and a
     message published just before exit still goes out)."""
-    import warnings
-
-    import rospy
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -641,7 +639,6 @@ _live = {"lists": None, "keys": (set(), set())}
 def _live_connections():
     """Keys of this process's open publisher and subscriber connections. Recomputed only when a
     connection list changed (rospy replaces the list on every change) or a key was added."""
-    from rospy import topics
 
     tm = topics.get_topic_manager()
     ident = (tuple(id(impl.connections) for impl in list(tm.pubs.values())),
@@ -656,7 +653,6 @@ def _live_connections():
 def _install_hooks(participant):
     """Count, per connection, every message this process publishes and every message whose
     subscriber callbacks have returned (rospy's publisher and subscriber internals, wrapped)."""
-    from rospy import topics
 
     _hooks["participant"] = participant
     if _hooks["installed"]:
@@ -702,7 +698,6 @@ _state = {"me": _Wall()}
 
 def enabled():
     """Whether this ROS graph runs on a lockstep clock (``/use_sim_time`` and ``/lockstep/enabled``)."""
-    import rospy
 
     try:
         return bool(rospy.get_param("/use_sim_time", False)) and bool(rospy.get_param(ENABLED_PARAM, False))
@@ -714,7 +709,6 @@ def join(phase=CONTROL, timeout=30.0):
     """Take part in the lockstep if the graph runs on one; returns this process's participant
     (inactive, with the wall-clock behaviour, when there is no lockstep). Call it right after
     ``rospy.init_node``, before any publisher or subscriber is made."""
-    import rospy
 
     me = _state["me"]
     if me.active or not enabled():
