@@ -29,6 +29,10 @@
        node), so the bench starts at the same simulated time however fast each process comes up -->
   <arg name="expect" default="/mock_psm /gamma_probe_sim"/>
   <arg name="probe_rate" default="10.0"/>
+  <!-- the mock's instrument (the dVRK's tool name, as the node's ~instrument) and the simulated
+       probe's model file (empty: config/probe.yaml) -->
+  <arg name="instrument" default="PROGRASP_FORCEPS:420093"/>
+  <arg name="probe_config" default=""/>
   <param name="/use_sim_time" value="$(arg sim_time)"/>
   <!-- Set before any node starts, so that each one knows it must join the lockstep (which it
        does only on simulated time). -->
@@ -42,6 +46,7 @@
   </node>
   <node pkg="dvrk_radioguide" type="mock_psm.py" name="mock_psm" output="log">
     <param name="arm" value="$(arg arm)"/>
+    <param name="instrument" value="$(arg instrument)"/>
   </node>
   <node pkg="dvrk_radioguide" type="gamma_probe_sim.py" name="gamma_probe_sim" output="log">
     <param name="arm" value="$(arg arm)"/>
@@ -49,5 +54,6 @@
     <param name="noise" value="$(arg noise)"/>
     <param name="seed" value="$(arg seed)"/>
     <param name="rate" value="$(arg probe_rate)"/>
+    <param if="$(eval probe_config != '')" name="probe_config" value="$(arg probe_config)"/>
   </node>
 </launch>

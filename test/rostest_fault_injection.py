@@ -68,6 +68,8 @@ SCENARIOS = [
     ("p1_cps_stops", "scan", ("running", PHASE_I, 5), ("probe", "stop"), 4, ("stale_cps",), 2 * PERIOD),
     ("p1_one_nan_sample", "scan", ("running", PHASE_I, 5), ("mock", "nan"), 1, None, None),
     ("p1_joint_noise", "scan", ("running", PHASE_I, 5), ("mock", "noise 0.0002"), 1, None, None),
+    # The dVRK bridge's repeats: each measured_js state twice, stamps equal up to 0.4 us.
+    ("p1_repeat_stamps", "scan", ("running", PHASE_I, 5), ("mock", "repeat_stamps"), 1, None, None),
     ("p2_stop_publishing", "hybrid", ("running", PHASE_II, 2), ("mock", "stop_publishing"), 4,
      ("stale_js", "stale_cp"), STALE_BOUND),
     ("p2_fault", "hybrid", ("running", PHASE_II, 2), ("mock", "fault"), 4, ("arm_state",), 3 * PERIOD),
@@ -190,6 +192,11 @@ class TestFaultInjection(unittest.TestCase):
             name, proc.returncode, {k: summary.get(k) for k in ("outcome", "abort_kind", "abort_reason")}))
         if kinds is None:
             self.assertNotEqual(summary["outcome"], "aborted", "%s: aborted: %s" % (name, summary["abort_reason"]))
+            if fault[1] == "repeat_stamps":
+                # Ridden through: the repeats counted, none taken for a clock going backwards.
+                rejected = summary["rejected_js"]
+                self.assertGreater(rejected["repeated_js"], 0, "%s: no repeat seen: %s" % (name, rejected))
+                self.assertEqual(rejected["time_backwards"], 0, "%s: %s" % (name, rejected))
         else:
             self.assertEqual(summary["outcome"], "aborted")
             self.assertIn(summary.get("abort_kind"), kinds, "%s: abort %s: %s" % (

@@ -1,12 +1,16 @@
 #!/usr/bin/env python3
-"""rostest node (localize_modes.test): every mode localises five targets through the ROS stack.
+"""rostest node (localize_modes.test): every mode runs end to end through the ROS stack.
 
-Targets: EpisodeSetup.draw_targets(50 mm, seed 0), episodes 0, 2, 3, 4 and 5 (episode 1 is a
-source 200 mm from the start, at the edge of what any mode reaches). The stack runs on the
+What only ROS shows: each mode's run on the real topics (the mock PSM, the simulated probe, the
+node's servo stream, its records and markers), held to what the batched evaluation does on the
+same targets. The operator flow, and decisions bit-identical to the evaluation's controller, are
+pytest's (test/test_run_flow.py, test/test_run_faults.py, on the fake transport), so a few targets
+per mode suffice here: ``EPISODES`` of EpisodeSetup.draw_targets(50 mm, seed 0) per mode (scan
+takes 300-550 steps to a target, hybrid and drl about 100, so scan gets one). The stack runs on the
 lockstep clock (``lockstep.py``: simulated time advances when every node has done its step), so
-the records do not depend on the machine's load; the probe's noise of episode i is seeded with i. For each mode the node runs once per target and is
-scored as the batched evaluation scores (``run_record.score_record`` against the ground-truth
-topic). The batched evaluation of the same mode is run here too (64 episodes, seed 0, the same
+the records do not depend on the machine's load; the probe's noise of episode i is seeded with i.
+For each mode the node runs once per target and is scored as the batched evaluation scores
+(``run_record.score_record`` against the ground-truth topic). The batched evaluation of the same mode is run here too (64 episodes, seed 0, the same
 targets and noise model) and gives what the ROS runs must do, since both run the same controller
 on the same joint and probe models and differ only in the noise draws:
 
@@ -19,7 +23,9 @@ on the same joint and probe models and differ only in the noise draws:
   baseline, whose outcome does hang on the draws), must not be below what the batched rate makes
   likely: at least the largest m with P(Binomial(n, rate) < m) <= 1 %, with the batched
   evaluation's rate over its 64 episodes and n the targets it applies to (drl: those the batched
-  run reaches).
+  run reaches). With two targets a mode this floor is 1 for a self-stop rate above 90 % and 0
+  below it (drl's 47 %): for drl the ROS test then shows that it runs, declares truly and
+  records, not its rate, which is the batched evaluation's to measure.
 
 The first record of each mode is checked for completeness (summary.json keys, the rosbag read
 back with the rosbag API, steps.csv, report.png), and the lockstep clock must have dropped no
@@ -43,7 +49,9 @@ from dvrk_radioguide.ros.stack_episodes import StackEpisodes
 from rostest_helpers import lockstep_report
 
 PKG = "dvrk_radioguide"
-EPISODES = (0, 2, 3, 4, 5)
+#: Episodes per mode: 0 and 3 are targets every mode reaches in the batched evaluation (episode 1
+#: is a source 200 mm from the start, at the edge of what any mode reaches).
+EPISODES = {"scan": (0,), "hybrid": (0, 3), "drl": (0, 3)}
 SIGMA_MM, SEED = 50.0, 0
 BATCHED_RUNS = 64
 #: A count below what the batched rate makes this unlikely fails the test.
@@ -100,8 +108,7 @@ class TestLocalizeModes(unittest.TestCase):
         lockstep.join(lockstep.OBSERVERS)
         lockstep_report()  # subscribed before any wait
         cls.setup = episodes.EpisodeSetup.from_config()
-        all_targets = cls.setup.draw_targets(SIGMA_MM, max(EPISODES) + 1, SEED)
-        cls.targets = all_targets[list(EPISODES)]
+        cls.all_targets = cls.setup.draw_targets(SIGMA_MM, max(max(e) for e in EPISODES.values()) + 1, SEED)
         cls.base = rospy.get_param("/record_dir")
         cls.namespaces = set()  # marker namespaces seen (the arrays themselves are large)
         cls._sub = rospy.Subscriber("/hybrid_localize/markers", MarkerArray,
@@ -140,22 +147,23 @@ class TestLocalizeModes(unittest.TestCase):
         runner = StackEpisodes(mode, os.path.join(self.base, mode), start_tip=self.setup.start_pose()[:3, 3],
                                node_params={"noise": "paper"}, timeout_s=600, seed=SEED)
         scores = []
-        for i, target in zip(EPISODES, self.targets):
-            s = runner.run(target, index=i)
+        episodes_of = EPISODES[mode]
+        for i in episodes_of:
+            s = runner.run(self.all_targets[i], index=i)
             rospy.loginfo("%s episode %d: %s, %d steps, closest %.2f mm, final tip %.2f mm from the source, %.0f s wall"
                           % (mode, i, s["outcome"], s["steps"], s["min_distance_mm"], s["final_distance_mm"], s["wall_s"]))
             scores.append(s)
-            if i == EPISODES[0]:
+            if i == episodes_of[0]:
                 self.check_record(s["record"])
         outcomes = [s["outcome"] for s in scores]
         reached = [bool(s["success"]) for s in scores]
         declared = [bool(s["declared"]) for s in scores]
-        reached_b = [bool(success_b[i]) for i in EPISODES]
+        reached_b = [bool(success_b[i]) for i in episodes_of]
         closest = [round(s["min_distance_mm"], 1) for s in scores]
         print("\n%s through ROS: reached %s, declared %s, closest %s mm, steps %s; batched on the same targets: "
               "reached %s, declared %s; batched rates over %d: success %.3f, self-stop %.3f"
               % (mode, reached, declared, closest, [s["steps"] for s in scores], reached_b,
-                 [bool(declared_b[i]) for i in EPISODES], BATCHED_RUNS, success_rate, declared_rate))
+                 [bool(declared_b[i]) for i in episodes_of], BATCHED_RUNS, success_rate, declared_rate))
         self.assertNotIn("aborted", outcomes, "%s outcomes %s" % (mode, outcomes))
         finals = [s["final_distance_mm"] for s in scores if s["declared"]]
         self.assertTrue(np.all(np.asarray(finals) <= 5.0), "%s declared at %s mm" % (mode, finals))
@@ -167,12 +175,12 @@ class TestLocalizeModes(unittest.TestCase):
                                                "at its success rate %.3f); closest %s mm"
                                     % (got, n, need, success_rate, closest))
         else:
-            missed = [i for i, r, rb in zip(EPISODES, reached, reached_b) if rb and not r]
+            missed = [i for i, r, rb in zip(episodes_of, reached, reached_b) if rb and not r]
             self.assertEqual(missed, [], "%s did not reach episodes %s, which the batched evaluation reaches; "
                                          "closest %s mm" % (mode, missed, closest))
-        need = binomial_floor(len(EPISODES), declared_rate)
+        need = binomial_floor(len(episodes_of), declared_rate)
         self.assertGreaterEqual(sum(declared), need, "%s declared %d of %d (at least %d at the batched self-stop rate "
-                                                     "%.3f); outcomes %s" % (mode, sum(declared), len(EPISODES),
+                                                     "%.3f); outcomes %s" % (mode, sum(declared), len(episodes_of),
                                                                               need, declared_rate, outcomes))
         namespaces = set(self.namespaces)
         wanted = {"probe_axis", "detection_cone", "tip_path", "estimated_source"}

@@ -2,11 +2,14 @@
 """rostest node (mock_faults.test): each fault-injection parameter does what it says.
 
 PSM1 ``~fault/stop_publishing_at``, PSM2 ``~fault/fault_at``, PSM3 ``~fault/nan_at``, PSM4
-``~fault/joint_noise_std``, and the simulated probe's ``~stop_at`` (on PSM4). The times come from
+``~fault/joint_noise_std``, PSM5 ``~fault/repeat_stamps`` with ``~instrument`` the Large Needle
+Driver 420006, an unknown ``~instrument`` (exit 2), and the simulated probe's ``~stop_at`` (on
+PSM4). The times come from
 the parameter server and count from each node's start: for a mock, the stamp of its latched
 start-up operating_state; for the probe, the stamp of its first ground-truth message.
 """
 import math
+import subprocess
 import sys
 import time
 import unittest
@@ -27,7 +30,8 @@ from dvrk_radioguide.ros.probe_sim_node import GROUND_TRUTH_TOPIC, READING_TOPIC
 from rostest_helpers import Recorder, by_stamp, pose_matrix_of, state_tuples, wait_for_text, wait_until
 
 PKG = "dvrk_radioguide"
-ARMS = ("PSM1", "PSM2", "PSM3", "PSM4")
+ARMS = ("PSM1", "PSM2", "PSM3", "PSM4", "PSM5")
+NEEDLE_DRIVER = "LARGE_NEEDLE_DRIVER:420006"
 #: How long a stopped stream must stay silent to count as stopped (s).
 SILENCE = 1.0
 
@@ -167,6 +171,31 @@ class TestMockFaults(unittest.TestCase):
         both = sorted(set(m1) & set(s1))[-50:]
         self.assertTrue(both)
         self.assertEqual(max(float(np.abs(joints(m1[s]) - joints(s1[s])).max()) for s in both), 0.0)
+
+    def test_repeat_stamps_and_the_instrument(self):
+        rec = self.rec["PSM5"]
+        self.assertTrue(rec["js"].wait_count(200, 5.0))
+        msgs = rec["js"].messages()[-200:]
+        # Each state twice: the second of a pair has the first's joints, its stamp 0.4 us off.
+        pairs = [(a, b) for a, b in zip(msgs[:-1], msgs[1:]) if a.position == b.position
+                 and 0 < abs((b.header.stamp - a.header.stamp).to_nsec()) < 1000]
+        self.assertGreaterEqual(len(pairs), 99, "%d repeated pairs in 200 samples" % len(pairs))
+        # measured_cp is the FK of the mock's instrument (the base transform is the identity here).
+        measured, poses = by_stamp(rec["js"]), by_stamp(rec["cp"])
+        common = [s for s in poses if s in measured]
+        self.assertGreater(len(common), 50)
+        for s in common[-20:]:
+            q, p = joints(measured[s]), pose_matrix_of(poses[s])[:3, 3]
+            self.assertLess(np.linalg.norm(fk_dh(q, NEEDLE_DRIVER)[:3, 3] - p), 1e-6)
+            self.assertGreater(np.linalg.norm(fk_dh(q)[:3, 3] - p), 1e-3)  # not the ProGrasp's
+
+    def test_an_unknown_instrument_is_refused_with_exit_2(self):
+        proc = subprocess.run(["rosrun", PKG, "mock_psm.py", "__name:=mock_bad", "_arm:=PSM9",
+                               "_instrument:=NO_SUCH_TOOL:1"], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, universal_newlines=True, timeout=60)
+        self.assertEqual(proc.returncode, 2, proc.stdout)
+        self.assertIn("~instrument: unknown instrument 'NO_SUCH_TOOL:1'; known: ", proc.stdout)
+        self.assertIn(NEEDLE_DRIVER, proc.stdout)
 
     def test_probe_stop_at(self):
         at = float(rospy.get_param("/gamma_probe_sim/stop_at"))

@@ -7,10 +7,13 @@ full output goes to build/test_results/<name>.log; the last line is `N passed, N
 
 The tests on the lockstep clock (their launch file sets the bench's ``lockstep`` to true) give
 the same results however loaded the machine, so they run ``--jobs`` at a time (default 2, or
-$ROSTEST_JOBS), each on a master of its own; the wall-clock ones (about the machine, or about
-wall-time behaviour) run after them, one at a time, with nothing else of this suite running.
-Usage: run_rostests.py [--jobs N] [NAME ...]   (names without .test; default: all)
+$ROSTEST_JOBS), each on a master of its own, the longest first; the wall-clock ones (about the
+machine, or about wall-time behaviour) run after them, one at a time. ``--clock lockstep`` or
+``--clock wall`` runs only those (make test runs the lockstep ones beside pytest, the wall-clock
+ones alone afterwards).
+Usage: run_rostests.py [--jobs N] [--clock lockstep|wall] [NAME ...]   (names without .test; default: all)
 """
+import argparse
 import glob
 import os
 import re
@@ -57,13 +60,27 @@ def run_one(path, env):
     return name, ok, ntests, bad, time.time() - start, proc.stdout
 
 
+#: The longest lockstep tests, started first so that two jobs end close together.
+LONGEST_FIRST = ("localize_modes", "fault_injection")
+
+
+def _name(path):
+    return os.path.splitext(os.path.basename(path))[0]
+
+
 def main(argv):
-    jobs = int(os.environ.get("ROSTEST_JOBS", "2"))
-    if argv[:1] == ["--jobs"]:
-        jobs, argv = int(argv[1]), argv[2:]
+    parser = argparse.ArgumentParser(description="Run the rostests (test/*.test).")
+    parser.add_argument("--jobs", type=int, default=int(os.environ.get("ROSTEST_JOBS", "2")),
+                        help="lockstep tests at a time")
+    parser.add_argument("--clock", choices=("lockstep", "wall"), help="only the tests on this clock")
+    parser.add_argument("names", nargs="*", help="tests to run (names without .test; default: all)")
+    args = parser.parse_args(argv)
+    jobs = args.jobs
     files = sorted(glob.glob(os.path.join(HERE, "*.test")))
-    if argv:
-        files = [f for f in files if os.path.splitext(os.path.basename(f))[0] in argv]
+    if args.names:
+        files = [f for f in files if _name(f) in args.names]
+    if args.clock:
+        files = [f for f in files if on_lockstep(f) == (args.clock == "lockstep")]
     if not files:
         print("no rostest files found")
         return 1
@@ -85,7 +102,9 @@ def main(argv):
             if not ok:
                 print("\n".join("    " + line for line in output.splitlines()[-30:]), flush=True)
 
-    lockstep_files = [f for f in files if on_lockstep(f)]
+    lockstep_files = sorted((f for f in files if on_lockstep(f)),
+                            key=lambda f: (LONGEST_FIRST.index(_name(f)) if _name(f) in LONGEST_FIRST
+                                           else len(LONGEST_FIRST), _name(f)))
     queue = list(lockstep_files)
 
     def worker():

@@ -104,6 +104,21 @@ def test_lost_messages_are_written_off_once():
     assert s.quiescent()
 
 
+def test_what_was_written_off_goes_with_the_participant():
+    """A node started anew under the same name counts from 0, on a connection whose "host:port"
+    may be the one its former self had: the loss written off before must not stand for it."""
+    s = bench()
+    s.advance(s.next_turn())
+    s.ack("/node", ack(s, due=START + 50 * MS, phase=lockstep.CONTROL, tx=[("a:1", "/mock", 3)]))
+    s.ack("/mock", ack(s, k=0, p=0, due=START + 10 * MS, rx=[("a:1", "/node", 2)]))
+    s.forgive()
+    s.leave("/node")
+    s.join("/node")
+    s.ack("/node", ack(s, due=START + 50 * MS, phase=lockstep.CONTROL, tx=[("a:1", "/mock", 1)]))
+    s.ack("/mock", ack(s, k=0, p=0, due=START + 10 * MS, rx=[("a:1", "/node", 1)]))
+    assert s.in_flight() == {}
+
+
 def test_a_settle_round_follows_a_round_with_traffic_for_who_asked():
     s = bench()
     s.advance(s.next_turn())                             # (1, 2, 0): the node sends, then waits for an answer

@@ -104,7 +104,9 @@ class Schedule(object):
         self.start_ns, self.step_ns = int(start_ns), int(step_ns)
         self.k, self.p, self.r = 0, 0, 0
         self.acks = {}        # name -> latest acknowledgement
-        self.forgiven = {}    # connection -> sent - received accepted as lost (a full queue)
+        # (connection, sender, receiver) -> sent - received accepted as lost (a full queue). A
+        # connection is "host:port" of its subscriber's end, which a later connection can reuse.
+        self.forgiven = {}
         self.version = 0      # of the membership
         self.round_sent = 0   # messages sent between participants when the round began
 
@@ -116,12 +118,19 @@ class Schedule(object):
         return sorted(self.acks)
 
     def join(self, name):
+        self._forget(name)
         self.acks[name] = {"k": None, "p": None, "r": None, "due": None, "tx": [], "rx": [], "busy": True}
         self.version += 1
 
     def leave(self, name):
+        self._forget(name)
         if self.acks.pop(name, None) is not None:
             self.version += 1
+
+    def _forget(self, name):
+        # A participant that joins again (a node started anew under the same name) counts its
+        # connections from 0: what was lost to its former self is no longer in its counts.
+        self.forgiven = {c: n for c, n in self.forgiven.items() if name not in (c[1], c[2])}
 
     def ack(self, name, ack):
         """Store ``ack`` if ``name`` is a participant; False otherwise (ignored)."""
@@ -205,7 +214,7 @@ class Schedule(object):
             if src not in self.acks or dst not in self.acks:
                 continue
             diff = (sent[conn][2] if conn in sent else 0) - (received[conn][2] if conn in received else 0)
-            if diff != self.forgiven.get(conn, 0):
+            if diff != self.forgiven.get((conn, src, dst), 0):
                 out[conn] = (src, dst, diff)
         return out
 
@@ -216,8 +225,8 @@ class Schedule(object):
         """Accept what is in flight now as lost (returns it): a message dropped by a full queue
         would otherwise hold the clock for ever."""
         lost = self.in_flight()
-        for conn, (_, _, diff) in lost.items():
-            self.forgiven[conn] = diff
+        for conn, (src, dst, diff) in lost.items():
+            self.forgiven[(conn, src, dst)] = diff
         return lost
 
     def next_turn(self):
@@ -393,10 +402,12 @@ class Participant(object):
         self._send_ack()
 
     # -- what this process sends and receives -------------------------------------------------
-    def _count_tx(self, key, peer, n):
+    def _count_tx(self, key, peer, n, fresh=False):
+        """Count ``n`` messages sent on connection ``key`` to ``peer``; ``fresh``: the first on a new
+        connection, whose count starts anew (a closed connection's "host:port" can come back)."""
         with self._cv:
             entry = self._tx.get(key)
-            if entry is None:
+            if entry is None or fresh or entry[0] != peer:
                 self._tx[key] = [peer, n]
             else:
                 entry[1] += n
@@ -407,10 +418,10 @@ class Participant(object):
                 # (from a subscriber callback, the acknowledgement after the callback covers it).
                 self._ack_if_idle()
 
-    def _count_rx(self, key, peer, n):
+    def _count_rx(self, key, peer, n, fresh=False):
         with self._cv:
             entry = self._rx.get(key)
-            if entry is None:
+            if entry is None or fresh or entry[0] != peer:
                 self._rx[key] = [peer, n]
             else:
                 entry[1] += n
@@ -671,9 +682,10 @@ def _install_hooks(participant):
             result = original_publish(self, message, connection_override)
             if result is not False:
                 for c in conns:
+                    fresh = getattr(c, "_lockstep_key", None) is None
                     key = _conn_key(c, True)
                     if key is not None:
-                        part._count_tx(key, getattr(c, "endpoint_id", None), 1)
+                        part._count_tx(key, getattr(c, "endpoint_id", None), 1, fresh)
         return result
 
     def receive_callback(self, msgs, connection):
@@ -684,9 +696,10 @@ def _install_hooks(participant):
             _tls.in_callback = False
         part = _hooks["participant"]
         if part is not None and msgs:
+            fresh = getattr(connection, "_lockstep_key", None) is None
             key = _conn_key(connection, False)
             if key is not None:
-                part._count_rx(key, getattr(connection, "callerid_pub", None), len(msgs))
+                part._count_rx(key, getattr(connection, "callerid_pub", None), len(msgs), fresh)
 
     topics._PublisherImpl.publish = publish
     topics._SubscriberImpl.receive_callback = receive_callback

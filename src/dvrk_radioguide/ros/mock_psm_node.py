@@ -2,9 +2,11 @@
 
 Speaks the topics of a real dVRK 2.2 arm under ``/<arm>/`` (see README, "The mock PSM"), with
 its operating states, warning texts, homing, ``servo_jp``/``move_jp`` behaviour and tracking
-faults. Kinematics from the package's URDF through KDL: ``measured_cp`` is the instrument's
-jaw-tip frame (``<arm>_base`` = base transform * chain), as on the real arm; the probe tip is
-never computed here.
+faults. Kinematics through KDL, of the instrument ``~instrument`` (the dVRK's tool name, as the
+localisation node's ``~instrument``: ``psm_model.INSTRUMENTS``, default the ProGrasp 420093; an
+unknown name is a start-up error, exit 2): ``measured_cp`` is the instrument's jaw-tip frame
+(``<arm>_base`` = base transform * chain) and ``local/measured_cp`` the chain alone, as on the real
+arm; the probe tip is never computed here.
 
 Parameters (private): ``arm`` (PSM1), ``rate`` (100 Hz), ``aux_rate`` (default ``rate``: the
 rate of jaw/*, setpoint_cp, local/* and measured_cv; lower it for a 1 kHz load test), ``config`` (config/mock_psm.yaml),
@@ -20,7 +22,10 @@ start on the node's clock, start being the stamp of the latched start-up operati
 ``fault/stop_publishing_at`` (the periodic topics go silent, the state stays as it is),
 ``fault/fault_at`` (FAULT with an error text), ``fault/joint_noise_std`` (rad or m added to
 measured_js; measured_cp is the FK of the noisy joints, as on the real arm), ``fault/nan_at``
-(one measured_js sample whose positions are NaN; that tick's measured_cp stays finite).
+(one measured_js sample whose positions are NaN; that tick's measured_cp stays finite),
+``fault/repeat_stamps`` (true: every measured_js sample is sent twice, the repeat 0.4 us earlier
+or later, as the dVRK's cisst-ros bridge, which publishes the latest state at its own rate,
+sends the same state twice with a stamp equal up to rounding).
 
 Faults can also be injected while running, to hit a chosen phase of a client's run: publish one
 of ``FAULT_COMMANDS`` on ``~fault/inject`` (std_msgs/String, e.g. ``rostopic pub -1
@@ -61,6 +66,7 @@ FAULT_COMMANDS = {
     "wrong_names": "measured_js carries joint names that are not the PSM's",
     "short": "measured_js carries 5 positions",
     "time_backwards": "measured_js stamps run backwards",
+    "repeat_stamps": "every measured_js sample is sent twice, the repeat restamped 0.4 us earlier or later",
     "noise": "'noise <std>': add Gaussian noise of <std> (rad or m) to measured_js",
     "resume": "clear every injected fault except FAULT",
 }
@@ -118,7 +124,12 @@ class MockPsmNode(object):
         if names not in ("2.2", "2.3"):
             raise ValueError("~joint_names must be 2.2 or 2.3, got %r" % names)
         self.joint_names = list(psm_model.JOINT_NAMES if names == "2.2" else psm_model.JOINT_NAMES_23)
-        self.kinematics = PsmKinematics()
+        instrument = rospy.get_param("~instrument", psm_model.DEFAULT_INSTRUMENT)
+        try:
+            self.instrument = psm_model.check_instrument(instrument)
+        except ValueError as exc:
+            raise ValueError("~instrument: %s" % exc)
+        self.kinematics = PsmKinematics(instrument=self.instrument)
         self.base = pose_matrix(np.asarray(rospy.get_param("~base_xyz", [0.0, 0.0, 0.0]), float),
                                 np.asarray(rospy.get_param("~base_rpy", [0.0, 0.0, 0.0]), float))
         self.duplicate = bool(rospy.get_param("~duplicate_state_messages", True))
@@ -128,6 +139,7 @@ class MockPsmNode(object):
         self.fault_at = float(fault.get("fault_at", -1.0))
         self.noise_std = float(fault.get("joint_noise_std", 0.0))
         self.nan_at = float(fault.get("nan_at", -1.0))
+        self._repeats = 0
         self.rng = np.random.default_rng(int(rospy.get_param("~seed", 0)))
         self.catch_up = bool(rospy.get_param("~catch_up", rospy.get_param("/use_sim_time", False)))
         self._pending_servo = []   # (stamp, q) of servo_jp not yet due (catch_up only)
@@ -171,7 +183,9 @@ class MockPsmNode(object):
             rospy.Subscriber(ns + "free", Empty, self._on_free, queue_size=5),
         ]
         self.servo_count = 0
-        self.injected = set()        # faults from ~fault/inject that are on
+        self.injected = set()        # faults from ~fault/inject (and ~fault/repeat_stamps) that are on
+        if bool(fault.get("repeat_stamps", False)):
+            self.injected.add("repeat_stamps")
         self._backwards_stamp = None
         self.pub_onset = rospy.Publisher("~fault/onset", String, queue_size=5, latch=True)
         self.subs.append(rospy.Subscriber("~fault/inject", String, self._on_inject, queue_size=10))
@@ -344,6 +358,13 @@ class MockPsmNode(object):
             if topic == "measured_js":
                 self._corrupt_measured_js(msg)
             self.pub[topic].publish(msg)
+            if topic == "measured_js" and "repeat_stamps" in self.injected:
+                # The bridge's second send of the same state: a stamp equal up to rounding.
+                self._repeats += 1
+                again = JointState(name=msg.name, position=msg.position, velocity=msg.velocity, effort=msg.effort)
+                again.header.frame_id = msg.header.frame_id
+                again.header.stamp = msg.header.stamp + rospy.Duration(0, 400 if self._repeats % 2 else -400)
+                self.pub[topic].publish(again)
         for topic in ("jaw/measured_js", "jaw/setpoint_js") if aux else ():
             if not listened(topic):
                 continue
@@ -410,8 +431,8 @@ class MockPsmNode(object):
         # In lockstep the loop wakes on a grid of absolute simulated time (every 1/rate), so its
         # phase to the probe's and the node's loops is the same however the bench started.
         period_ns = int(round(1e9 / self.rate))
-        rospy.loginfo("mock_psm: %s ready at %g Hz (state DISABLED, like a dVRK console at start)%s",
-                      self.arm, self.rate, " (catching up missed ticks)" if self.catch_up else "")
+        rospy.loginfo("mock_psm: %s ready at %g Hz with %s (state DISABLED, like a dVRK console at start)%s",
+                      self.arm, self.rate, self.instrument, " (catching up missed ticks)" if self.catch_up else "")
         model_time = None
         while not rospy.is_shutdown():
             with self.lock:
