@@ -49,9 +49,10 @@ from dvrk_radioguide.ros.stack_episodes import StackEpisodes
 from rostest_helpers import lockstep_report
 
 PKG = "dvrk_radioguide"
-#: Episodes per mode: 0 and 3 are targets every mode reaches in the batched evaluation (episode 1
-#: is a source 200 mm from the start, at the edge of what any mode reaches).
-EPISODES = {"scan": (0,), "hybrid": (0, 3), "drl": (0, 3)}
+#: Episodes per mode: 3 and 4 are targets every mode reaches in the batched evaluation, among the
+#: shortest runs (scan about 340 steps on episode 4); episode 1 is a source 200 mm from the
+#: start, at the edge of what any mode reaches.
+EPISODES = {"scan": (4,), "hybrid": (3, 4), "drl": (3, 4)}
 SIGMA_MM, SEED = 50.0, 0
 BATCHED_RUNS = 64
 #: A count below what the batched rate makes this unlikely fails the test.
