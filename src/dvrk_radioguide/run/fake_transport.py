@@ -424,16 +424,6 @@ class FakeTransport(Transport):
         status)."""
         self._triggers.append([predicate, action])
 
-    def _repeat(self):
-        names, positions, stamp = self._published
-        self._repeats += 1
-        return names, positions, stamp + (0.4e-6 if self._repeats % 2 else -0.4e-6)
-
-    def _receive(self, names, positions, stamp):
-        q, _ = self.js_validator.check(names, positions, stamp)
-        if q is not None:  # rejected samples and repeats never become the latest
-            self.js = (q, self.world.t)
-
     def inject(self, kind):
         """One of ``FAULTS``, now."""
         if kind not in FAULTS:
