@@ -215,11 +215,12 @@ class Transport(abc.ABC):
 
     @abc.abstractmethod
     def wall_time(self):
-        """Wall-clock time (s) for the run's wall-clock deadlines."""
+        """Wall-clock time (s) for the run's wall-clock deadlines (a transport whose waits do not
+        run on the wall clock, as a lockstep bench's, gives its own clock's time)."""
 
     @abc.abstractmethod
     def sleep(self, seconds):
-        """Sleep ``seconds`` of wall-clock time (a polling loop's pause)."""
+        """Sleep ``seconds`` of wall-clock time (a polling loop's pause; of ``wall_time``'s clock)."""
 
     @abc.abstractmethod
     def sleep_until(self, t):
