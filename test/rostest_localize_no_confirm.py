@@ -5,11 +5,12 @@ In order: the node reaches its first prompt (enable) and says on ~status that it
 next 5 s nothing reaches the mock PSM (no state_command, servo_jp or move_jp) and the arm stays
 DISABLED; a 'no' on ~confirm aborts the run; its record folder holds a valid summary.json
 (outcome aborted, the reason naming the answer), a rosbag that reads back, steps.csv and report.png.
+On the lockstep simulated clock (``lockstep.py``), so that the 5 s are the node's 5 s however busy
+the machine is; the clock must have dropped no participant.
 """
 import json
 import os
 import sys
-import time
 import unittest
 
 import rospy
@@ -17,11 +18,15 @@ import rostest
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
+from dvrk_radioguide.ros import lockstep
 from dvrk_radioguide.ros.arm_client import ArmClient
 from dvrk_radioguide.ros.crtk import StringStamped
 from dvrk_radioguide.run.run_record import read_summary
 
-from rostest_helpers import Recorder, wait_until
+from rostest_helpers import Recorder, lockstep_report, wait_until
+
+#: How long the node must wait at its prompt with nothing sent (simulated s).
+QUIET_S = 5.0
 
 PKG = "dvrk_radioguide"
 
@@ -34,6 +39,8 @@ class TestNoConfirm(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         rospy.init_node("rostest_localize_no_confirm")
+        lockstep.join(lockstep.OBSERVERS)
+        lockstep_report()  # subscribed before any wait
         cls.status = Recorder("/hybrid_localize/status", String)
         cls.commands = [Recorder("/PSM1/servo_jp", JointState), Recorder("/PSM1/move_jp", JointState),
                         Recorder("/PSM1/state_command", StringStamped)]
@@ -43,7 +50,8 @@ class TestNoConfirm(unittest.TestCase):
     def test_01_waits_at_the_first_prompt(self):
         msg = self.status.wait_for(lambda m: status_of(m)["state"] == "confirm_enable", 60.0)
         self.assertIsNotNone(msg, "the node never reached its enable prompt")
-        time.sleep(5.0)
+        quiet_until = rospy.get_rostime() + rospy.Duration(QUIET_S)
+        self.assertTrue(wait_until(lambda: rospy.get_rostime() >= quiet_until, 120.0))
         for rec in self.commands:
             self.assertEqual(len(rec), 0, "%s reached the mock while the node waited" % rec.topic)
         self.assertEqual(self.arm.operating_state()[0], "DISABLED")
@@ -72,6 +80,12 @@ class TestNoConfirm(unittest.TestCase):
         self.assertIn("/PSM1/operating_state", topics)
         self.assertTrue(os.path.isfile(os.path.join(folder, "steps.csv")))
         self.assertEqual(os.path.dirname(folder), os.path.abspath(self.record_base))
+
+
+    def test_99_no_participant_dropped(self):
+        report = lockstep_report()
+        self.assertIsNotNone(report, "no report of the lockstep clock")
+        self.assertEqual(report["dropped"], [], "the lockstep clock dropped a participant")
 
 
 if __name__ == "__main__":
