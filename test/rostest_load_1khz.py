@@ -99,7 +99,9 @@ class TestLoad1kHz(unittest.TestCase):
                        "exit": proc.returncode}, stream, indent=1)
         self.assertIn(proc.returncode, (0, 1), "the run ended with %s: %s" % (proc.returncode, summary["abort_reason"]))
         self.assertNotEqual(summary["outcome"], "aborted")
-        rejected = {k: v for k, v in (summary.get("rejected_js") or {}).items() if k != "accepted_js"}
+        # Counts of rejections only: accepted samples and the dVRK bridge's repeats are not.
+        rejected = {k: v for k, v in (summary.get("rejected_js") or {}).items()
+                    if k not in ("accepted_js", "repeated_js")}
         self.assertEqual(sum(rejected.values()), 0, "samples were rejected: %s" % rejected)
         # The record.
         self.assertEqual(len(steps["step"]), summary["steps"])
