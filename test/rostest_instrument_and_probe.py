@@ -16,6 +16,12 @@ local/measured_cp are that chain's FK) and the simulated probe ``test/probe_othe
   stop rule's radius), and its record must name both: the instrument, a passed kinematics check,
   and the probe file's SHA-256. A node that believed another probe model than the one simulated
   would fit the wrong response to its readings.
+- The two agree on the probe: the readings the node recorded (steps.csv: the raw cps at each
+  decision's tip pose) follow the file's model, not config/probe.yaml's. The paper noise is 2 %
+  of the rate (plus 0.01 cps), whose median absolute deviation is 1.35 % of the rate; the bound,
+  a median of ``AGREE`` relative to the model, leaves room for the tip moving by a fraction of a
+  step between the reading's dwell and the pose recorded with it, and the default model, whose
+  l, C1, C2 and r are 17-55 % off the file's, must be further off than that.
 """
 import hashlib
 import json
@@ -36,13 +42,15 @@ from dvrk_radioguide.ros.arm_client import ArmClient
 from dvrk_radioguide.ros.crtk import StringStamped
 from dvrk_radioguide.ros.probe_sim_node import GROUND_TRUTH_TOPIC
 from dvrk_radioguide.ros.stack_episodes import hold_until_joined, wait_node
-from dvrk_radioguide.run.run_record import read_summary
+from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps
+from dvrk_radioguide.run.run_record import read_steps, read_summary
 
 from rostest_helpers import Recorder, lockstep_report, wait_until
 
 PKG = "dvrk_radioguide"
 CONSOLE = "LARGE_NEEDLE_DRIVER:420006"
 RADIUS_MM = 5.0  # the stop rule's radius: a declaration must have the tip this close
+AGREE = 0.05     # median |reading - model| / model of a probe the node and the simulation agree on
 
 
 def status_of(msg):
@@ -90,11 +98,11 @@ class TestInstrumentAndProbe(unittest.TestCase):
         self.assertIsNotNone(final, "%s: no final status with the record folder (see %s.log)" % (name, name))
         folder = status_of(final)["record"]
         self.assertTrue(wait_until(lambda: os.path.isfile(os.path.join(folder, "summary.json")), 10.0))
-        return code, read_summary(folder)
+        return code, read_summary(folder), folder
 
     def test_1_the_default_instrument_is_refused_before_anything_moves(self):
         before = {topic: len(r) for topic, r in self.commands.items()}
-        code, summary = self.run_node("prograsp", [])
+        code, summary, _ = self.run_node("prograsp", [])
         self.assertEqual(code, 2, "exit %s: %s" % (code, summary.get("abort_reason")))
         self.assertEqual((summary["outcome"], summary["abort_kind"]), ("aborted", "kinematics"))
         self.assertIn(CONSOLE, summary["abort_reason"])
@@ -107,7 +115,7 @@ class TestInstrumentAndProbe(unittest.TestCase):
         self.assertFalse(state is not None and state[1], "the arm was homed: %s" % (state,))
 
     def test_2_the_console_s_instrument_and_the_probe_s_file_localise(self):
-        code, summary = self.run_node("needle_driver", ["_instrument:=%s" % CONSOLE])
+        code, summary, folder = self.run_node("needle_driver", ["_instrument:=%s" % CONSOLE])
         self.assertEqual(code, 0, "exit %s: %s, %s" % (code, summary["outcome"], summary.get("abort_reason")))
         self.assertEqual(summary["outcome"], "localized")
         self.assertEqual(summary["instrument"], CONSOLE)
@@ -120,6 +128,21 @@ class TestInstrumentAndProbe(unittest.TestCase):
         print("\n%s with %s: localised in %d steps, tip %.2f mm from the source"
               % (CONSOLE, os.path.basename(self.probe_config), summary["steps"], distance_mm))
         self.assertLessEqual(distance_mm, RADIUS_MM)
+        steps = read_steps(os.path.join(folder, "steps.csv"))
+        tips = np.stack([steps["tip_x"], steps["tip_y"], steps["tip_z"]], axis=1).astype(float)
+        axes = np.stack([steps["axis_x"], steps["axis_y"], steps["axis_z"]], axis=1).astype(float)
+        cps = np.asarray(steps["cps_raw"], dtype=float)
+        source = np.array([p.x, p.y, p.z])
+        off = {}
+        for name, path in (("file", self.probe_config), ("default", None)):
+            params = ProbeParams.from_config(path)
+            model = np.array([float(np.ravel(expected_cps(t, a, source, params=params))[0])
+                              for t, a in zip(tips, axes)])
+            off[name] = float(np.median(np.abs(cps - model) / np.maximum(model, 1e-9)))
+        print("readings against the file's model: median %.1f %% off; against config/probe.yaml's: %.1f %%"
+              % (100 * off["file"], 100 * off["default"]))
+        self.assertLessEqual(off["file"], AGREE)
+        self.assertGreater(off["default"], AGREE)
 
     def test_99_no_participant_dropped(self):
         report = lockstep_report()
