@@ -15,8 +15,11 @@ from collections import namedtuple
 
 #: What a controller is given each control cycle. Shapes: q, qd (N,6); tip, axis (N,3) in metres
 #: in the PSM base frame (axis a unit vector); cps_raw, cps_filtered (N,); step (N,) long, the
-#: number of cycles since the arm's episode began.
-Observation = namedtuple("Observation", "q qd tip axis cps_raw cps_filtered step")
+#: number of cycles since the arm's episode began. counts, dwell_s (N,) or None: the reading's raw
+#: counts and its dwell (s) where the probe gives them (the robot's ``ProbeReading``); only the
+#: Bayesian modes read them, and derive counts from cps_raw and the believed dwell without them.
+Observation = namedtuple("Observation", "q qd tip axis cps_raw cps_filtered step counts dwell_s",
+                         defaults=(None, None))
 
 #: What a controller returns. q_setpoint (N,6) joint setpoint for the next cycle; done (N,) bool,
 #: the controller has finished (and holds); localized (N,) bool, it declares the source found

@@ -64,20 +64,27 @@ class ObservationBuilder:
             raise ObservationError("cps_raw is not finite for arm(s) %s" % bad[:10])
         return q, cps
 
-    def reset(self, q, cps_raw, mask=None):
+    def _extra(self, counts, dwell_s):
+        """The optional per-reading counts and dwell (N,) as tensors (None stays None)."""
+        return tuple(None if v is None else _batch(v, (), what, self.n, self.dtype, self.device)
+                     for v, what in ((counts, "counts"), (dwell_s, "dwell_s")))
+
+    def reset(self, q, cps_raw, mask=None, counts=None, dwell_s=None):
         """Start episodes for the arms in ``mask`` (all when None); returns their first Observation.
 
         Reset arms get step 0, qd 0 and a filter restarted at their reading. The other rows of
         the returned Observation repeat the last one built (or this data when there is none).
+        ``counts`` and ``dwell_s`` (N,), optional, are passed on with the reading (whole rows).
         """
         q, cps = self._inputs(q, cps_raw)
+        counts, dwell_s = self._extra(counts, dwell_s)
         mask = _mask(mask, self.n, self.device)
         tip, axis = self.kinematics.probe_tip_axis(q)
         self.kalman.reset(mask=mask, x0=cps)
         if self._last is None:
             self._q = q.clone()
             self._last = Observation(q, torch.zeros_like(q), tip, axis, cps, cps.clone(),
-                                     torch.zeros(self.n, dtype=torch.long, device=self.device))
+                                     torch.zeros(self.n, dtype=torch.long, device=self.device), counts, dwell_s)
             return self._last
         m1, m3, m6 = mask, mask.unsqueeze(-1), mask.unsqueeze(-1)
         last = self._last
@@ -86,20 +93,22 @@ class ObservationBuilder:
             torch.where(m6, q, last.q), torch.where(m6, torch.zeros_like(q), last.qd),
             torch.where(m3, tip, last.tip), torch.where(m3, axis, last.axis),
             torch.where(m1, cps, last.cps_raw), torch.where(m1, cps, last.cps_filtered),
-            torch.where(m1, torch.zeros_like(last.step), last.step))
+            torch.where(m1, torch.zeros_like(last.step), last.step), counts, dwell_s)
         self._last = obs
         return obs
 
-    def build(self, q_measured, cps_raw):
-        """One control cycle: the Observation of every arm (step counters advance by one)."""
+    def build(self, q_measured, cps_raw, counts=None, dwell_s=None):
+        """One control cycle: the Observation of every arm (step counters advance by one);
+        ``counts`` and ``dwell_s`` (N,), optional, are passed on with the reading."""
         if self._last is None:
             raise ObservationError("ObservationBuilder.build called before reset")
         q, cps = self._inputs(q_measured, cps_raw)
+        counts, dwell_s = self._extra(counts, dwell_s)
         tip, axis = self.kinematics.probe_tip_axis(q)
         qd = (q - self._q) / self.dt
         filtered = torch.as_tensor(self.kalman.update(cps, check=False), dtype=self.dtype, device=self.device)
         self._q = q
-        obs = Observation(q, qd, tip, axis, cps, filtered, self._last.step + 1)
+        obs = Observation(q, qd, tip, axis, cps, filtered, self._last.step + 1, counts, dwell_s)
         self._last = obs
         return obs
 

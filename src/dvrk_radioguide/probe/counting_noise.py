@@ -14,6 +14,7 @@
 import math
 
 import numpy as np
+from scipy.special import gammaln, log_ndtr
 
 from ..array_backend import is_torch
 from ..config import ConfigError
@@ -69,6 +70,46 @@ class NoiseModel:
         if self.kind == "paper":
             return self.sigma_abs ** 2 + (self.sigma_rel * rate) ** 2
         return rate * 0.0
+
+    def log_likelihood(self, rate, cps, counts=None):
+        """log p(reading | expected rate), exact, elementwise (numpy, Python numbers or torch).
+
+        ``poisson``: the reading is ``counts`` (or, without them, ``cps * dwell_s`` rounded, which
+        recovers the counts of a reading made by ``sample``): k log(mu) - mu - log k!, mu =
+        rate * dwell_s. ``paper``: a Gaussian of variance ``variance(rate)`` clipped at 0: its
+        density at a positive reading, the probability Phi(-rate / sd) of a reading of 0, -inf
+        below 0. ``none`` (a reading equal to the rate) has no density; it is scored as ``paper``
+        with this model's sigmas, a model-error allowance, which is what the Bayesian modes use.
+        """
+        if is_torch(rate) or is_torch(cps) or is_torch(counts):
+            import torch
+
+            ref = next(v for v in (rate, cps, counts) if is_torch(v))
+            dtype = ref.dtype if ref.is_floating_point() else torch.float64
+
+            def t(x):
+                return torch.as_tensor(x, dtype=dtype, device=ref.device)
+
+            rate, cps = t(rate), t(cps)
+            counts = None if counts is None else t(counts)
+            lgamma, log, where, sqrt, rint = torch.lgamma, torch.log, torch.where, torch.sqrt, torch.round
+            lndtr = torch.special.log_ndtr
+        else:
+            rate, cps = np.asarray(rate, dtype=float), np.asarray(cps, dtype=float)
+            counts = None if counts is None else np.asarray(counts, dtype=float)
+            lgamma, log, where, sqrt, rint, lndtr = gammaln, np.log, np.where, np.sqrt, np.rint, log_ndtr
+        if self.kind == "poisson":
+            k = rint(cps * self.dwell_s) if counts is None else counts
+            mu = rate * self.dwell_s
+            # k log(mu) is 0 for k = 0 even at mu = 0 (a reading of 0 at zero rate is certain)
+            klog = where(k > 0, k * log(where(mu > 0, mu, 1.0)), 0.0 * mu)
+            out = klog - mu - lgamma(k + 1.0)
+            return where((k > 0) & (mu <= 0), -np.inf + 0.0 * mu, out)
+        var = self.sigma_abs ** 2 + (self.sigma_rel * rate) ** 2
+        sd = sqrt(var)
+        dens = -0.5 * log(2.0 * np.pi * var) - (cps - rate) ** 2 / (2.0 * var)
+        zero = lndtr(-rate / sd)
+        return where(cps > 0, dens, where(cps == 0, zero, -np.inf + 0.0 * rate))
 
     def sample(self, rate, generator=None, check=True):
         """Draw one reading per element of ``rate``: returns ``(cps, counts)``, same type and shape.
