@@ -113,3 +113,83 @@ drl:
   settle_distance_mm: 10.0
   settle_sigma_mm: 1.5
   init_distance_mm: 50.0
+
+# -- The Bayesian searcher (modes bayes and hybrid_bayes: control/bayes_mode.py) -------------
+
+bayes_prior:
+  # Where the source may be before any reading. Default: the episodes' target spread
+  # (config/episodes.yaml): the nominal target 45 mm from the start tip, 30 deg off the start
+  # axis at azimuth 90 deg, an isotropic Gaussian, sources at least min_depth_mm in front of the
+  # start detector face. One sigma for every spread: the widest, 70 mm (a narrower prior than
+  # the sources' spread would miss the outer ones; docs/results_poisson.md measures the matched one).
+  distance_mm: 45.0
+  angle_deg: 30.0
+  azimuth_deg: 90.0
+  sigma_mm: 70.0
+  min_depth_mm: 5.0
+  # A pre-operative estimate instead: [x, y, z] in the arm's base frame (m), with its sd (mm).
+  point_base_m: []
+  point_sigma_mm: 20.0
+  # The activity is unknown: log-uniform between these (x the calibration source, ~87 cps at
+  # contact). Two decades; 0.1 rather than lower because every weaker-source hypothesis must be
+  # ruled out from close by, which the search pays for.
+  activity_min: 0.1
+  activity_max: 20.0
+
+bayes_posterior:
+  # The particle filter (control/bayes_posterior.py): particles over position and log
+  # activity, exact likelihood of every reading, tempering, resampling and MH moves.
+  particles: 512
+  ess_fraction: 0.5       # resample when the effective sample size falls below half
+  mh_steps: 2             # MH moves owed per particle after a resampling
+  background_moves: 32    # ... and per arm and cycle besides, so the cloud keeps exploring
+  mh_budget: 262144       # particle x entry evaluations per cycle (and tempering stage) at most
+  mh_min_chunk: 16
+  mh_scale: 1.19
+  birth_fraction: 0.25    # data-driven proposals in the view of recent bright readings
+  birth_readings: 16
+  birth_range_mm: [2.0, 80.0]
+  birth_cone_deg: 40.0
+  birth_defensive: 0.3
+  max_stages: 60          # tempering stages per reading at most
+  merge_tol_mm: 0.1       # a reading where the last one was (a dwell) joins its history entry
+  merge_tol_deg: 0.2
+  history_chunk: 32768
+  compute_dtype: float32  # the MH history likelihood and the planner's rates (2.5x faster)
+
+bayes_planner:
+  # Candidate poses scored by information per second (control/bayes_planner.py).
+  targets: 8
+  standoffs_mm: [30.0, 15.0, 6.0]
+  max_travel_mm: 60.0
+  mi_bins: 128
+  horizon_s: 2.0
+  tip_speed_mm_s: 120.0
+  turn_speed_deg_s: 400.0
+  travel_weight: 1.0      # share of the travel time counted as time without information
+  keep_bonus: 0.15
+  max_wrist_deg: 70.0
+  joint_margin_rad: 0.05
+  insertion_margin_m: 0.005
+  box_margin_mm: 5.0
+
+bayes:
+  max_steps: 3000         # 300 s at 10 Hz
+  seed: 0
+  dwell_s: 0.0            # 0: the noise model's dwell where an observation has none
+  min_dwell_cycles: 5     # stop and stare: hold a reached goal this long, then plan again
+  max_plan_age: 15
+  step_mm: 12.0           # tip step per cycle (the envelope allows 15 mm and 12 mm of insertion)
+  turn_deg: 40.0
+  ik_iterations: 3
+  ik_damping: 0.002
+  rotation_weight_m: 0.03
+  # Endgame and stop rule (from the posterior alone, no ground truth):
+  approach_radius_mm: 5.0     # 95 % radius at most this: go to the estimate
+  approach_standoff_mm: 2.0   # ... and stand this far short of it
+  stop_radius_mm: 4.0         # declare when P(source within 4 mm of the tip) >= 0.99
+  stop_probability: 0.99
+  stop_bayes_factor: 100.0    # ... and the readings raised those odds 100-fold over the prior's
+  confirm_cycles: 3           # ... for 3 cycles in a row, the tip held at the goal
+  stop_max_surprise: 3.0      # ... each reading within 3 sd of what the posterior predicted
+  hold_tol_mm: 1.0

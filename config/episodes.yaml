@@ -46,6 +46,9 @@ success:
   # Our cap on Phase I (the whole episode in scan mode, which the paper does not bound: its
   # scan steps are "High"): 1000 steps = 100 s at 10 Hz.
   max_phase1_steps: 1000
+  # The Bayesian modes are judged by probe time instead: one budget for the whole episode, no
+  # phase caps (3000 steps = 300 s at 10 Hz; evaluate.py --time-budget-s overrides it there).
+  budget_steps: 3000
 
 # Noise settings selected by name (--noise). The Gaussian sizes of `paper` are in
 # config/probe.yaml (noise.sigma_abs, noise.sigma_rel).

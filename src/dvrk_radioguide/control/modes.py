@@ -13,6 +13,8 @@ import torch
 from .. import paths
 from ..config import ConfigError, load_config, validate_section
 from .angle_module import ANGLE_MODULE_SCHEMA
+from .bayes_mode import SECTIONS as BAYES_SECTIONS
+from .bayes_mode import BayesController, HybridBayesController, check_bayes_config
 from .controller import ControllerError
 from .enveloped import EnvelopedController
 from .policy_modes import DRL_SCHEMA, HYBRID_SCHEMA, DrlController, HybridController
@@ -28,6 +30,8 @@ MODES = {
     "scan": ScanController,
     "hybrid": HybridController,
     "drl": DrlController,
+    "bayes": BayesController,
+    "hybrid_bayes": HybridBayesController,
 }
 
 #: Sections of config/controller.yaml, name -> schema.
@@ -38,6 +42,8 @@ SCHEMAS = {
     "scan": SCAN_SCHEMA,
     "hybrid": HYBRID_SCHEMA,
     "drl": DRL_SCHEMA,
+    # the Bayesian searcher's prior, posterior, planner and mode (one section for both modes)
+    **BAYES_SECTIONS,
 }
 
 
@@ -69,6 +75,7 @@ def _cross_check(cfg, where):
         check_scanner_config(cfg["scanner"])
     except ScannerError as exc:
         raise ConfigError("%s: %s" % (where, exc))
+    check_bayes_config(cfg)
     am = cfg["angle_module"]
     if am["init_distance_max_mm"] < am["init_distance_min_mm"]:
         raise ConfigError("%s: angle_module.init_distance_max_mm must be >= init_distance_min_mm" % where)
@@ -83,7 +90,7 @@ def make_controller(mode, n, kinematics, probe_params, noise, config=None, devic
                     control_period_s=0.1):
     """A ``Controller`` for ``n`` arms, behind the safety envelope.
 
-    mode: a registered mode name ('scan', 'hybrid', 'drl'). kinematics: ``BatchedPsmKinematics`` (its dtype is
+    mode: a registered mode name (``MODES``). kinematics: ``BatchedPsmKinematics`` (its dtype is
     used; its device must be ``device``). probe_params: the believed ``ProbeParams``. noise: the
     ``NoiseModel`` that weights readings in the angle module. config: None (config/controller.yaml),
     a path, or a dict of sections. safety: None (config/safety.yaml), a path, or an ``envelope``
@@ -96,4 +103,6 @@ def make_controller(mode, n, kinematics, probe_params, noise, config=None, devic
     cfg = controller_config(config)
     section = safety if isinstance(safety, dict) else load_safety_config(safety)
     envelope = BatchedSafetyEnvelope(kinematics, n, section, control_period_s=control_period_s)
-    return EnvelopedController(MODES[mode](n, kinematics, probe_params, noise, cfg), envelope)
+    cls = MODES[mode]
+    extra = {"safety": section} if getattr(cls, "takes_safety", False) else {}
+    return EnvelopedController(cls(n, kinematics, probe_params, noise, cfg, **extra), envelope)

@@ -2,7 +2,8 @@
 
 ``RunProtocol`` holds the sections the robot node needs as much as the evaluation: the start
 pose (``start.joints``), the success rule and step caps (``success``: the paper's 5 mm within
-150 Phase II steps, our Phase I cap) and the named noise settings (``noise_setting("paper")``,
+150 Phase II steps, our Phase I cap; for a mode judged by probe time, its ``budgeted`` class
+attribute true, one budget of ``budget_steps`` instead) and the named noise settings (``noise_setting("paper")``,
 ``noise_setting("poisson")``: the probe parameters and noise model a controller believes). The
 target spread and the evaluation's sizes are in the same file; drawing targets from them is the
 simulation's business (``sim.episodes.EpisodeSetup``, a ``RunProtocol``). The file's schema is
@@ -52,6 +53,8 @@ SCHEMAS = {
         "radius_mm": config.Field(float, 5.0, "success: probe tip within this distance of the source (mm)", low=0.0),
         "max_phase2_steps": config.Field(int, 150, "success only within this many steps after Phase I", low=1),
         "max_phase1_steps": config.Field(int, 1000, "cap on Phase I steps (the whole scan-mode episode)", low=1),
+        "budget_steps": config.Field(int, 3000, "a mode judged by probe time (the Bayesian ones): its steps in all, "
+                                                "no phase caps (3000: 300 s at 10 Hz)", low=1),
     },
     "noise_paper": _NOISE_SECTION,
     "noise_poisson": _NOISE_SECTION,
@@ -85,6 +88,7 @@ class RunProtocol:
         self.radius_mm = success["radius_mm"]
         self.max_phase1_steps = success["max_phase1_steps"]
         self.max_phase2_steps = success["max_phase2_steps"]
+        self.budget_steps = success["budget_steps"]
 
     @classmethod
     def from_config(cls, path=None, **kw):

@@ -1,0 +1,227 @@
+"""Where to put the probe next: candidate poses scored by expected information per second.
+
+For each arm the planner draws ``targets`` source hypotheses from the posterior and builds, for
+each, candidate probe poses that point at it: from where the tip is (look only), and at each of
+the ``standoffs_mm`` short of it on the line from the tip (the tip moving at most
+``max_travel_mm`` that way). The current pose and the last goal are candidates too.
+
+Score of a candidate c: the expected information of the readings of a horizon ``horizon_s``
+taken at c about the source (position and activity), divided by horizon + travel time. The
+information is the pairwise lower bound of Kolchinsky and Tracey (2017) on the mutual information
+between the source and the reading, over ``mi_samples`` equally weighted posterior draws theta_m:
+
+    I(c) >= -1/M sum_i log( 1/M sum_j exp(-D_B(y | theta_i, c ; y | theta_j, c)) )
+
+with D_B the Bhattacharyya distance between the reading's distributions under two draws:
+(sqrt(mu_i) - sqrt(mu_j))^2 / 2 for Poisson counts of means mu = lam tau, and the Gaussian
+formula for the paper-like noise (n readings of variance v(lam) averaged). Why this bound: it
+needs no truncation of the count sum (near the source a horizon holds hundreds of counts), it
+is at most the particles' entropy and it is a true lower bound for any mixture (so a few particles
+with a huge rate do not inflate a pose's value beyond the entropy they stand for, as a
+variance-based score would). D_B is (s_i - s_j)^2 / 2 in a one-dimensional coordinate s of the
+reading, so the particles are binned on s and the double sum costs O(P + bins^2).
+
+Travel time: the tip's way at ``tip_speed_mm_s`` and the axis turn at ``turn_speed_deg_s``, in
+whole control cycles. Candidates the arm cannot take are left out by a cheap kinematic check:
+the wrist point (the tip less the wrist-to-tip length along the axis) must lie within the
+insertion range from the remote centre of motion (the PSM base origin), the outer yaw and pitch
+it implies within their limits, the axis within ``max_wrist_deg`` of the shaft, and the tip in
+the safety box. The motion itself is damped least squares on the arm's Jacobian (``bayes_mode``),
+and the safety envelope remains the last gate.
+"""
+import math
+
+import torch
+
+from ..robot import psm_model
+from ..config import Field
+
+BAYES_PLANNER_SCHEMA = {
+    "targets": Field(int, 8, "posterior draws candidate poses are built around", low=1, high=256),
+    "standoffs_mm": Field(list, [30.0, 15.0, 6.0], "candidate tips this far short of a draw (mm)", low=0.0),
+    "max_travel_mm": Field(float, 60.0, "a candidate tip is at most this far from the current tip (mm)",
+                           low=1.0, high=500.0),
+    "mi_bins": Field(int, 128, "bins of the reading coordinate in the information bound", low=8, high=4096),
+    "horizon_s": Field(float, 2.0, "readings of this long a dwell are scored at a candidate (s)", low=0.01,
+                       high=100.0),
+    "tip_speed_mm_s": Field(float, 120.0, "tip speed the travel time assumes (mm/s)", low=1.0, high=1000.0),
+    "turn_speed_deg_s": Field(float, 400.0, "axis turn rate the travel time assumes (deg/s)", low=1.0,
+                              high=10000.0),
+    # Readings go on while the arm travels, so travel is not all lost time: it counts this much.
+    "travel_weight": Field(float, 1.0, "share of the travel time that counts as time without information",
+                           low=0.0, high=1.0),
+    "keep_bonus": Field(float, 0.15, "the last goal's score counts this much more (against dithering)",
+                        low=0.0, high=10.0),
+    "max_wrist_deg": Field(float, 70.0, "a candidate axis at most this far from the shaft (deg)", low=1.0,
+                           high=89.0),
+    "joint_margin_rad": Field(float, 0.05, "outer yaw/pitch kept this far inside their limits (rad)", low=0.0,
+                              high=0.5),
+    "insertion_margin_m": Field(float, 0.005, "insertion kept this far inside its limits (m)", low=0.0, high=0.05),
+    "box_margin_mm": Field(float, 5.0, "candidate tips kept this far inside the safety box (mm)", low=0.0,
+                           high=100.0),
+}
+
+
+def bhattacharyya_mi(coord, weights, bins=128):
+    """Pairwise lower bound (nats) on the information of a reading, over weighted particles.
+
+    ``coord`` (k, C, P) > 0: each particle's reading in a coordinate where the Bhattacharyya
+    distance between two particles' reading distributions is (s_i - s_j)^2 / 2 (Poisson counts of
+    mean mu: s = sqrt(mu); a Gaussian of variance v(lam) over n readings: s = sqrt(n) / 2 int
+    dlam / sqrt(v)); ``weights`` (k, P) sum to 1. Returns (k, C): -sum_i w_i log sum_j w_j
+    exp(-D_ij) (Kolchinsky and Tracey 2017). The particles are binned on log s, ``bins`` bins per
+    arm spanning its candidates' range, so it costs O(P + bins^2) per candidate, not O(P^2), and
+    the bins are narrow (in s) where s is small: far from the source every particle reads about
+    the background, and the small differences between them are what a look there is worth.
+    """
+    k, c, p = coord.shape
+    z = torch.log(coord.clamp_min(1e-12))
+    lo = z.amin(dim=(1, 2), keepdim=True)
+    hi = z.amax(dim=(1, 2), keepdim=True)
+    width = ((hi - lo) / (bins - 1)).clamp_min(1e-6)
+    b = ((z - lo) / width).round().long().clamp(0, bins - 1)
+    w = torch.zeros(k, c, bins, dtype=coord.dtype, device=coord.device)
+    w.scatter_add_(-1, b, weights[:, None, :].expand(k, c, p))
+    grid = torch.arange(bins, dtype=coord.dtype, device=coord.device)
+    centre = torch.exp(lo.reshape(k, 1) + width.reshape(k, 1) * grid)   # (k, bins), in s
+    diff = centre[:, :, None] - centre[:, None, :]
+    kernel = torch.exp(-0.5 * diff * diff)                               # (k, bins, bins)
+    dens = torch.matmul(w, kernel)                                       # (k, C, bins)
+    # empty bins far from every particle have a density that underflows to 0: they weigh nothing
+    tiny = torch.finfo(coord.dtype).tiny
+    return -torch.where(w > 0, w * torch.log(dens.clamp_min(tiny)), torch.zeros_like(w)).sum(-1)
+
+
+def _rotate_towards(axis, goal, max_angle):
+    """Unit axes turned from ``axis`` towards ``goal`` (both (k, 3) unit) by at most max_angle (rad)."""
+    cos = (axis * goal).sum(-1).clamp(-1.0, 1.0)
+    angle = torch.acos(cos)
+    perp = goal - cos[:, None] * axis
+    pn = perp.norm(dim=-1, keepdim=True)
+    # opposite axes: turn about any perpendicular
+    helper = torch.where(axis[:, :1].abs() < 0.9, torch.tensor([1.0, 0.0, 0.0], dtype=axis.dtype),
+                         torch.tensor([0.0, 1.0, 0.0], dtype=axis.dtype))
+    alt = torch.cross(axis, helper, dim=-1)
+    perp = torch.where(pn > 1e-9, perp / pn.clamp_min(1e-300), alt / alt.norm(dim=-1, keepdim=True))
+    step = torch.minimum(angle, torch.full_like(angle, max_angle))
+    out = torch.cos(step)[:, None] * axis + torch.sin(step)[:, None] * perp
+    return out / out.norm(dim=-1, keepdim=True)
+
+
+class ArmReach:
+    """The cheap kinematic check of candidate probe poses (see the module docstring)."""
+
+    def __init__(self, kinematics, cfg):
+        dt, dev = kinematics.dtype, kinematics.device
+        q0 = torch.zeros(1, 6, dtype=dt, device=dev)
+        q0[0, 2] = 0.08
+        _, before = kinematics._chain(q0)
+        tip, _ = kinematics.probe_tip_axis(q0)
+        wrist = before[4][0, :3, 3]
+        self.wrist_to_tip = float((tip[0] - wrist).norm())
+        # distance of the wrist point from the RCM at zero insertion
+        self.wrist0 = float(wrist.norm()) - 0.08
+        self.ins_lo = psm_model.JOINT_LOWER[2] + cfg["insertion_margin_m"]
+        self.ins_hi = psm_model.JOINT_UPPER[2] - cfg["insertion_margin_m"]
+        m = cfg["joint_margin_rad"]
+        self.yaw_max = psm_model.JOINT_UPPER[0] - m
+        self.pitch_max = psm_model.JOINT_UPPER[1] - m
+        self.cos_wrist = math.cos(math.radians(cfg["max_wrist_deg"]))
+
+    def ok(self, tip, axis):
+        """(...) bool for tips (..., 3) m and unit axes (..., 3)."""
+        w = tip - self.wrist_to_tip * axis
+        wn = w.norm(dim=-1)
+        ins = wn - self.wrist0
+        shaft = w / wn.clamp_min(1e-12)[..., None]
+        yaw = torch.atan2(shaft[..., 0], -shaft[..., 2])
+        pitch = torch.asin((-shaft[..., 1]).clamp(-1.0, 1.0))
+        return (ins >= self.ins_lo) & (ins <= self.ins_hi) & (yaw.abs() <= self.yaw_max) \
+            & (pitch.abs() <= self.pitch_max) & ((shaft * axis).sum(-1) >= self.cos_wrist) & (shaft[..., 2] < 0)
+
+
+class BayesPlanner:
+    """Chooses a goal pose (tip, axis) per arm from the posterior (``BayesPosterior``)."""
+
+    def __init__(self, kinematics, posterior, noise, cfg, control_period_s=0.1, box=None):
+        self.kin = kinematics
+        self.post = posterior
+        self.cfg = dict(cfg)
+        self.reach = ArmReach(kinematics, self.cfg)
+        self.poisson = noise.kind == "poisson"
+        self.dwell = float(noise.dwell_s)
+        self.sigma_abs2 = float(noise.sigma_abs) ** 2
+        self.sigma_rel2 = float(noise.sigma_rel) ** 2
+        self.dt = float(control_period_s)
+        self.box = box  # callable tip (k, ..., 3) m, idx -> bool, or None
+
+    def information(self, idx, tip_mm, axis, horizon_s):
+        """Lower bound (k, C) on the information of a horizon's readings at candidate poses
+        tip_mm (k, C, 3), axis (k, C, 3), over all particles of arms idx with their weights."""
+        cd = self.post.compute_dtype
+        theta = self.post.theta[idx].to(cd)
+        w = self.post.weights(idx).to(cd)
+        unit = self.post.unit.pairs(theta[..., :3], tip_mm.to(cd), axis.to(cd)).transpose(1, 2)  # (k, C, P)
+        lam = torch.exp(theta[..., 3])[:, None] * unit + self.post.background
+        if self.poisson:
+            coord = torch.sqrt(lam * horizon_s)
+        else:
+            n = max(1.0, horizon_s / self.dt)
+            a, r = math.sqrt(self.sigma_abs2), math.sqrt(self.sigma_rel2)
+            # int dlam / sqrt(a^2 + r^2 lam^2) = asinh(r lam / a) / r (lam / a when r = 0)
+            g = torch.asinh(r * lam / a) / r if r > 0 and a > 0 else (lam / a if a > 0 else torch.log(lam) / r)
+            coord = 0.5 * math.sqrt(n) * g
+        return bhattacharyya_mi(coord, w, self.cfg["mi_bins"]).to(self.post.dtype)
+
+    def candidates(self, tip, axis, targets, keep_tip, keep_axis):
+        """Candidate tips (k, C, 3) m and axes (k, C, 3), last two: stay and keep the last goal.
+
+        Per target x: look at it from here; and for each standoff s, the points s short of it on
+        two lines, from the tip (straight at it) and from the remote centre of motion (looking
+        down the shaft, the wrist straight: reachable where the tip is not); a point farther
+        than ``max_travel_mm`` is replaced by the point that far on the way to it. Each
+        candidate's axis points at x from the candidate tip.
+        """
+        k, t = targets.shape[0], targets.shape[1]
+        x = 1e-3 * targets[..., :3]                         # (k, T, 3) m
+        rel = x - tip[:, None]
+        u_tip = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        u_rcm = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        tips = [tip[:, None].expand(k, t, 3)]
+        cap = 1e-3 * self.cfg["max_travel_mm"]
+        for s in self.cfg["standoffs_mm"]:
+            for u in (u_tip, u_rcm):
+                way = x - 1e-3 * s * u - tip[:, None]
+                length = way.norm(dim=-1, keepdim=True)
+                tips.append(tip[:, None] + way * (cap / length.clamp_min(1e-12)).clamp_max(1.0))
+        c_tip = torch.cat(tips, 1)
+        xx = x.repeat(1, len(tips), 1)
+        look = xx - c_tip
+        ln = look.norm(dim=-1, keepdim=True)
+        fallback = u_rcm.repeat(1, len(tips), 1)
+        c_axis = torch.where(ln > 1e-4, look / ln.clamp_min(1e-12), fallback)
+        c_tip = torch.cat([c_tip, tip[:, None], keep_tip[:, None]], 1)
+        c_axis = torch.cat([c_axis, axis[:, None], keep_axis[:, None]], 1)
+        return c_tip, c_axis
+
+    def plan(self, idx, tip, axis, keep_tip, keep_axis):
+        """Goal tip (k, 3) m, axis (k, 3) and its score for arms idx at tip, axis (k, 3)."""
+        cfg = self.cfg
+        targets = self.post.sample(cfg["targets"], idx)
+        c_tip, c_axis = self.candidates(tip, axis, targets, keep_tip, keep_axis)
+        info = self.information(idx, 1e3 * c_tip, c_axis, cfg["horizon_s"])
+        move = (c_tip - tip[:, None]).norm(dim=-1) * 1e3 / cfg["tip_speed_mm_s"]
+        turn = torch.acos((c_axis * axis[:, None]).sum(-1).clamp(-1.0, 1.0)) / math.radians(cfg["turn_speed_deg_s"])
+        travel = torch.ceil(torch.maximum(move, turn) / self.dt - 1e-9) * self.dt
+        score = info / (cfg["horizon_s"] + cfg["travel_weight"] * travel)
+        score[:, -1] = score[:, -1] * (1.0 + cfg["keep_bonus"])
+        ok = self.reach.ok(c_tip, c_axis)
+        if self.box is not None:
+            ok = ok & self.box(c_tip, idx)
+        ok[:, -2] = True  # staying where the arm is is always possible
+        score = torch.where(ok, score, torch.full_like(score, -math.inf))
+        # (a NaN score would win an argmax: none is expected, but it must never pick a pose)
+        score = torch.nan_to_num(score, nan=-math.inf)
+        best = score.argmax(-1)
+        rows = torch.arange(idx.shape[0], device=idx.device)
+        return c_tip[rows, best], c_axis[rows, best], score[rows, best]
