@@ -46,6 +46,14 @@ from ..probe.cps_filter import BatchedCpsKalman
 from ..control.observation import ObservationBuilder
 from .simulator import BatchedSimulator, SimulatorError, default_kinematics, resolve_device, resolve_dtype
 
+#: Modes judged by probe time alone (their class says ``budgeted``): no phase step caps, the
+#: episode ends at the time budget (default: the protocol's ``success.budget_steps``;
+#: ``--time-budget-s`` overrides it). The paper's modes keep the paper's step rule.
+TIME_BUDGET_MODES = tuple(sorted(name for name, cls in MODES.items() if getattr(cls, "budgeted", False)))
+
+#: Probe times (s) of the anytime tables: success by then.
+ANYTIME_S = (30.0, 60.0, 120.0, 300.0)
+
 #: The paper's simulation results (Tables I and II): success rate per spread, and mean steps
 #: (Phase I, Phase II) among successes; scan mode's steps are only "High" there.
 PAPER_SUCCESS = {
@@ -65,10 +73,13 @@ Z_95 = 1.959963984540054
 #: episode ended, its steps by phase, the closest approach), the control cycles the pool ran
 #: and the wall time; safety_counts: the safety envelope's verdicts over all commands
 #: ({'ok', 'clipped', 'refused'} -> count) or None.
+#: hit_steps: all steps (both phases) to the first hit; control_period_s: one step's probe time;
+#: time_budget_s: the budget the episodes ran under (None: the paper's step rule alone).
 EpisodeResults = collections.namedtuple(
     "EpisodeResults",
     "targets success hit_phase1 hit_phase2 declared declared_distance_mm end_reason steps "
-    "phase1_steps phase2_steps min_distance_mm cycles wall_s safety_counts", defaults=(None,))
+    "phase1_steps phase2_steps min_distance_mm cycles wall_s safety_counts hit_steps control_period_s "
+    "time_budget_s", defaults=(None, None, 0.1, None))
 
 
 class EvaluationError(ValueError):
@@ -98,11 +109,26 @@ def make_mode_controller(mode, n, kinematics, noise_setting, device, factory=Non
         raise EvaluationError("mode %r: its controller cannot be made: %s: %s" % (mode, type(exc).__name__, exc))
 
 
+def time_budget_for(mode, time_budget_s=None, setup=None, control_period_s=0.1):
+    """The probe-time budget (s) a mode's episodes run under: the one given, else for a mode of
+    ``TIME_BUDGET_MODES`` the protocol's ``budget_steps`` x the control period, else None (the
+    paper's step rule alone)."""
+    if time_budget_s is not None:
+        return float(time_budget_s)
+    if mode not in TIME_BUDGET_MODES:
+        return None
+    setup = episodes_mod.EpisodeSetup.from_config() if setup is None else setup
+    return setup.budget_steps * float(control_period_s)
+
+
 def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, batch_size=None,
-                 device="cpu", dtype=torch.float64, progress=None, factory=None):
+                 device="cpu", dtype=torch.float64, progress=None, factory=None, time_budget_s=None):
     """Play ``runs`` episodes of ``mode`` with targets of spread ``sigma_mm``; an EpisodeResults.
 
-    ``progress(k)`` is called with the number of episodes that just ended.
+    ``progress(k)`` is called with the number of episodes that just ended. ``time_budget_s``:
+    episodes also end after this much probe time (steps x control period), and a hit after it
+    does not count; for the ``TIME_BUDGET_MODES`` it replaces the phase step caps (default there:
+    their budget).
     """
     t0 = time.perf_counter()
     setup = episodes_mod.EpisodeSetup.from_config() if setup is None else setup
@@ -127,8 +153,12 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
     controller = make_mode_controller(mode, batch, kin, noise_setting, device, factory)
 
     radius, max_p1, max_p2 = setup.radius_mm, setup.max_phase1_steps, setup.max_phase2_steps
+    budget_s = time_budget_for(mode, time_budget_s, setup, sim.control_period_s)
+    max_steps = None if budget_s is None else int(round(budget_s / sim.control_period_s))
+    if mode in TIME_BUDGET_MODES:
+        max_p1 = max_p2 = max_steps
     out = {name: np.zeros(runs, dtype=bool) for name in ("success", "declared")}
-    for name in ("hit_phase1", "hit_phase2", "steps", "phase1_steps", "phase2_steps"):
+    for name in ("hit_phase1", "hit_phase2", "hit_steps", "steps", "phase1_steps", "phase2_steps"):
         out[name] = np.zeros(runs, dtype=np.int64)
     out["end_reason"] = np.full(runs, END_NOT_RUN, dtype=np.int64)
     for name in ("declared_distance_mm", "min_distance_mm"):
@@ -141,6 +171,7 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
     next_episode = batch
     state = {"p1": zeros(torch.long), "p2": zeros(torch.long), "steps": zeros(torch.long),
              "hit": zeros(torch.bool), "hit_p1": zeros(torch.long), "hit_p2": zeros(torch.long),
+             "hit_steps": zeros(torch.long),
              "min_d": zeros(dtype)}
     q, cps = sim.reset(targets=targets_t[:batch])
     last_d = sim.last_info["distance_mm"].clone()
@@ -163,13 +194,18 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
         state["p2"] += (moving & (phase == PHASE_POLICY)).long()
         state["steps"] += moving.long()
         in_time = (state["p2"] <= max_p2) & (state["p1"] <= max_p1)
+        if max_steps is not None:
+            in_time = in_time & (state["steps"] <= max_steps)
         new_hit = moving & ~info["fault"] & ~state["hit"] & (d <= radius) & in_time
         state["hit_p1"] = torch.where(new_hit, state["p1"], state["hit_p1"])
         state["hit_p2"] = torch.where(new_hit, state["p2"], state["hit_p2"])
+        state["hit_steps"] = torch.where(new_hit, state["steps"], state["hit_steps"])
         state["hit"] = state["hit"] | new_hit
         state["min_d"] = torch.where(moving, torch.minimum(state["min_d"], d), state["min_d"])
         faulted = moving & info["fault"]
         capped = moving & ~faulted & ((state["p2"] >= max_p2) | (state["p1"] >= max_p1))
+        if max_steps is not None:
+            capped = capped | (moving & ~faulted & (state["steps"] >= max_steps))
         obs = builder.build(q, cps)
         ended = stopping | faulted | capped
         if bool(ended.any()):
@@ -179,6 +215,7 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
             out["success"][ep] = get(state["hit"])
             out["hit_phase1"][ep] = get(state["hit_p1"])
             out["hit_phase2"][ep] = get(state["hit_p2"])
+            out["hit_steps"][ep] = get(state["hit_steps"])
             out["steps"][ep] = get(state["steps"])
             out["phase1_steps"][ep] = get(state["p1"])
             out["phase2_steps"][ep] = get(state["p2"])
@@ -208,7 +245,7 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
                 q, cps = sim.reset(mask=refill, targets=new_targets)
                 obs = builder.reset(q, cps, mask=refill)
                 controller.reset(obs, mask=refill)
-                for name in ("p1", "p2", "steps", "hit_p1", "hit_p2"):
+                for name in ("p1", "p2", "steps", "hit_p1", "hit_p2", "hit_steps"):
                     state[name] = torch.where(refill, torch.zeros_like(state[name]), state[name])
                 state["hit"] = state["hit"] & ~refill
                 d = sim.last_info["distance_mm"]
@@ -217,11 +254,48 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
     envelope = getattr(controller, "envelope", None)
     counts = dict(envelope.counts) if envelope is not None else None
     return EpisodeResults(targets=targets, cycles=cycles, wall_s=time.perf_counter() - t0, safety_counts=counts,
-                          **out)
+                          control_period_s=sim.control_period_s, time_budget_s=budget_s, **out)
 
 
 def _mean_or_none(values):
     return float(np.mean(values)) if len(values) else None
+
+
+def hit_times_s(results):
+    """Probe time (s) of each episode's first hit (steps of both phases x the control period);
+    inf where the episode did not succeed."""
+    steps = results.hit_steps
+    if steps is None:  # results built elsewhere (e.g. through ROS): the phases' steps to the hit
+        steps = results.hit_phase1 + results.hit_phase2
+    dt = results.control_period_s if results.control_period_s is not None else 0.1
+    return np.where(results.success, np.asarray(steps, dtype=float) * dt, np.inf)
+
+
+def anytime(results, times_s=ANYTIME_S):
+    """The anytime figures of one cell: success by each probe time (with 95 % Wilson intervals),
+    the median probe time to success over the successes, and t50, the time by which half of all
+    runs had succeeded (None when fewer did)."""
+    t = hit_times_s(results)
+    runs = len(t)
+    # a hit at exactly t counts as by t (steps x 0.1 s is not exact in binary)
+    by = {}
+    ci = {}
+    for limit in times_s:
+        k = int((t <= limit + 1e-9).sum())
+        by["%g" % limit] = k / float(runs)
+        ci["%g" % limit] = list(wilson_interval(k, runs))
+    ok = t[np.isfinite(t)]
+    # the smallest time by which at least half of all runs had succeeded
+    half = int(math.ceil(0.5 * runs))
+    t50 = float(np.sort(t)[half - 1]) if runs and len(ok) >= half else None
+    return {"success_by_s": by, "success_by_s_ci": ci,
+            "median_time_to_success_s": float(np.median(ok)) if len(ok) else None, "t50_s": t50}
+
+
+def success_curve(results, times_s):
+    """Share of the runs (array) that succeeded by each probe time of ``times_s``."""
+    t = hit_times_s(results)
+    return np.array([(t <= x + 1e-9).mean() for x in times_s])
 
 
 def score(results, mode, sigma_mm, radius_mm=5.0):
@@ -246,22 +320,25 @@ def score(results, mode, sigma_mm, radius_mm=5.0):
         "safety_counts": results.safety_counts,
         "steps_mean": float(results.steps.mean()),
         "min_distance_mm_median": float(np.median(results.min_distance_mm)),
+        "time_budget_s": results.time_budget_s,
         "paper_success_rate": PAPER_SUCCESS.get(mode, {}).get(float(sigma_mm)),
         "paper_phase1_steps": PAPER_STEPS.get(mode, (None, None))[0],
         "paper_phase2_steps": PAPER_STEPS.get(mode, (None, None))[1],
         "cycles": results.cycles, "wall_s": results.wall_s,
+        **anytime(results),
     }
 
 
 def evaluate(mode, sigma_mm, runs, seed=0, noise="paper", activity_scale=None, background_scale=None,
              dwell_s=None, setup=None, batch_size=None, device="cpu", dtype=None, progress=None, factory=None,
-             sigma_abs=None, sigma_rel=None):
+             sigma_abs=None, sigma_rel=None, time_budget_s=None):
     """One result row (dict) of the tables: ``run_episodes`` + ``score`` + the set-up stated."""
     setup = episodes_mod.EpisodeSetup.from_config() if setup is None else setup
     setting = setup.noise_setting(noise, activity_scale, background_scale, dwell_s, sigma_abs, sigma_rel)
     dtype = setup.evaluation["dtype"] if dtype is None else dtype
     batch = setup.evaluation["batch_size"] if batch_size is None else batch_size
-    results = run_episodes(mode, sigma_mm, runs, seed, setting, setup, batch, device, dtype, progress, factory)
+    results = run_episodes(mode, sigma_mm, runs, seed, setting, setup, batch, device, dtype, progress, factory,
+                           time_budget_s=time_budget_s)
     row = score(results, mode, sigma_mm, setup.radius_mm)
     row.update({
         "noise": noise, "noise_description": setting.noise.describe(),
@@ -327,7 +404,63 @@ def describe_setup(rows, setup):
         "Targets: nominal %s mm from the start tip, isotropic normal spread sigma, seed %d; simulator %s on %s, "
         "%d arms stepped together." % (
             "%g" % setup.sections["target"]["distance_mm"], r["seed"], r["dtype"], r["device"], r["batch_size"]),
-    ])
+    ] + ["Rows with a budget: the episode ends after that much probe time (0.1 s per reading); a mode in %s "
+         "has no phase step caps, only the budget. Success by t s: the tip first within %g mm by then."
+         % (", ".join(sorted(TIME_BUDGET_MODES)), r["radius_mm"])
+         for _ in [0] if any(row.get("time_budget_s") is not None for row in rows)])
+
+
+def format_anytime_table(rows):
+    """The anytime table: success by each probe time (95 % Wilson interval), the median probe time
+    to success over the successes, t50 (half of all runs succeeded by then) and self-stops."""
+    times = ["%g" % t for t in ANYTIME_S]
+    head = "| mode | sigma (mm) | runs | budget (s) | " + " | ".join("by %s s" % t for t in times) + \
+        " | median to success (s) | t50 (s) | self-stop true / false |"
+    lines = [head, "|" + "---|" * (7 + len(times))]
+    for r in rows:
+        by, ci = r.get("success_by_s", {}), r.get("success_by_s_ci", {})
+        cells = ["%.3f [%.3f, %.3f]" % (by[t], ci[t][0], ci[t][1]) if t in by else "-" for t in times]
+        budget = r.get("time_budget_s")
+        lines.append("| %s | %g | %d | %s | %s | %s | %s | %.3f / %.3f |" % (
+            r["mode"], r["sigma_mm"], r["runs"], "steps" if budget is None else "%g" % budget, " | ".join(cells),
+            _fmt(r.get("median_time_to_success_s")), _fmt(r.get("t50_s")), r["selfstop_true_rate"],
+            r["selfstop_false_rate"]))
+    return "\n".join(lines)
+
+
+def plot_success_curves(per_episode, out_dir, times_s=None):
+    """DIR/success_vs_time_<mode>.png: the share of runs that succeeded by each probe time, one
+    curve per spread. Returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    paths = []
+    modes = list(dict.fromkeys(mode for mode, _ in per_episode))
+    for mode in modes:
+        cells = [(sigma, res) for (m, sigma), res in per_episode.items() if m == mode]
+        horizon = max([res.time_budget_s or 0.0 for _, res in cells] +
+                      [float(np.max(np.where(np.isfinite(hit_times_s(res)), hit_times_s(res), 0.0))) for _, res in cells]
+                      + [ANYTIME_S[-1]])
+        grid = np.linspace(0.0, horizon, 601) if times_s is None else np.asarray(times_s, dtype=float)
+        fig, ax = plt.subplots(figsize=(6.0, 4.0))
+        for sigma, res in cells:
+            ax.plot(grid, success_curve(res, grid), label="sigma %g mm (%d runs)" % (sigma, len(res.success)))
+        for t in ANYTIME_S:
+            ax.axvline(t, color="0.85", lw=0.8, zorder=0)
+        ax.set_xlabel("probe time (s), 0.1 s per reading")
+        ax.set_ylabel("success (tip within 5 mm) by then")
+        ax.set_ylim(0.0, 1.0)
+        ax.set_xlim(0.0, horizon)
+        ax.set_title("%s: success versus time" % mode)
+        ax.legend(loc="lower right", fontsize=8)
+        fig.tight_layout()
+        path = os.path.join(out_dir, "success_vs_time_%s.png" % mode)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
 
 
 def _json_safe(value):
@@ -343,7 +476,8 @@ def write_results(rows, per_episode, out_dir, setup):
         json.dump([{k: _json_safe(v) for k, v in row.items()} for row in rows], stream, indent=2)
         stream.write("\n")
     with open(os.path.join(out_dir, "results.md"), "w") as stream:
-        stream.write("# Evaluation results\n\n" + format_table(rows) + "\n\n" + describe_setup(rows, setup) + "\n")
+        stream.write("# Evaluation results\n\n" + format_table(rows) + "\n\n## Success by probe time\n\n"
+                     + format_anytime_table(rows) + "\n\n" + describe_setup(rows, setup) + "\n")
     for (mode, sigma), res in per_episode.items():
         path = os.path.join(out_dir, "episodes_%s_sigma%g.csv" % (mode, sigma))
         with open(path, "w") as stream:
@@ -421,6 +555,11 @@ def build_parser(setup=None):
     parser.add_argument("--batch-size", type=_positive_int, default=ev["batch_size"],
                         help="arms simulated together")
     parser.add_argument("--dtype", choices=("float64", "float32"), default=ev["dtype"])
+    parser.add_argument("--time-budget-s", type=_number(0.0, True, "--time-budget-s"), default=None,
+                        help="probe time per episode (s); default: the paper's step rule for scan, drl and "
+                             "hybrid, the protocol's success.budget_steps x 0.1 s for %s"
+                             % ", ".join(TIME_BUDGET_MODES))
+    parser.add_argument("--no-plot", action="store_true", help="no success-versus-time PNG")
     parser.add_argument("--threads", type=_positive_int, default=1,
                         help="torch CPU threads (1: on a shared 2-core machine 2 threads were 5x slower)")
     parser.add_argument("--config", default=None, help="episodes config (default config/episodes.yaml)")
@@ -471,14 +610,19 @@ def main(argv=None, print_fn=print):
                 row, res = evaluate(mode, sigma, args.runs, args.seed, args.noise, args.activity_scale,
                                     args.background_scale, args.dwell_s, setup, args.batch_size, device,
                                     args.dtype, progress=bar.update if bar is not None else None,
-                                    sigma_abs=args.sigma_abs, sigma_rel=args.sigma_rel)
+                                    sigma_abs=args.sigma_abs, sigma_rel=args.sigma_rel,
+                                    time_budget_s=args.time_budget_s)
                 rows.append(row)
                 per_episode[(mode, sigma)] = res
     finally:
         if bar is not None:
             bar.close()
     write_results(rows, per_episode, args.out, setup)
+    if not args.no_plot:
+        plot_success_curves(per_episode, args.out)
     print_fn(format_table(rows))
+    print_fn("")
+    print_fn(format_anytime_table(rows))
     print_fn("")
     print_fn(describe_setup(rows, setup))
     print_fn("Wrote %s and %s" % (os.path.join(args.out, "results.json"), os.path.join(args.out, "results.md")))
