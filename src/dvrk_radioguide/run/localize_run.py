@@ -67,6 +67,9 @@ KINEMATICS_SAMPLES, KINEMATICS_SAMPLE_S = 5, 0.02
 PROBE_POLL_S, TEXT_POLL_S, FAULT_POLL_S = 0.1, 0.02, 0.005
 READING_WATCHDOG_S, READING_POLL_S, MOVE_POLL_S = 0.01, 0.005, 0.02
 
+#: Particles of the Bayesian posterior shown in RViz (the most probable ones).
+POSTERIOR_MARKER_POINTS = 200
+
 #: One step's log entry, written while the next decision streams.
 LoggedStep = collections.namedtuple("LoggedStep", "obs phase t_decision wall_decision decision_ms phase1 phase2 "
                                                   "moved t_obs")
@@ -448,7 +451,7 @@ class LocalizeRun:
         self._watchdog("the start")
         reading = self.wait_reading(t.now(), "first reading at the start pose")
         q = self.measured_q()
-        obs = s.builder.reset(q[None], [reading.cps])
+        obs = s.builder.reset(q[None], [reading.cps], **reading_counts(reading))
         self.controller.reset(obs)
         # The run's envelope gets the very box the controller's got at reset.
         self.envelope.set_box(obs.tip[0].numpy().astype(float), obs.axis[0].numpy().astype(float))
@@ -531,7 +534,7 @@ class LocalizeRun:
             self.moved += 1
             reading = self.wait_reading(max(times[-1], wanted), "step %d" % self.moved)
             last_stamp = reading.stamp
-            obs = s.builder.build(self.measured_q()[None], [reading.cps])
+            obs = s.builder.build(self.measured_q()[None], [reading.cps], **reading_counts(reading))
             pending = LoggedStep(obs, phase, t_dec, wall0, self.decision_ms[-1], self.phase1, self.phase2, self.moved,
                                  last_stamp)
             if self.phase2 >= s.max_phase2 or self.phase1 >= s.max_phase1 or self.moved >= s.max_steps:
@@ -596,7 +599,10 @@ class LocalizeRun:
                    cps_raw=raw, cps_filtered=filt, est_x=est[0], est_y=est[1], est_z=est[2],
                    est_angle_deg=float("nan") if angle is None else angle,
                    est_distance_mm=float("nan") if distance is None else distance,
-                   localized=int(bool(getattr(self.controller, "localized", torch.zeros(1))[0])))
+                   localized=int(bool(getattr(self.controller, "localized", torch.zeros(1))[0])),
+                   counts=float("nan") if obs.counts is None else float(obs.counts[0]),
+                   dwell_s=float("nan") if obs.dwell_s is None else float(obs.dwell_s[0]),
+                   posterior_r95_mm=self._posterior_radius())
         row.update({"q%d" % i: q[i] for i in range(6)})
         self.steps.append(**row)
         self.markers.add_step(tip, axis, raw, phase == PHASE_SCAN)
@@ -609,13 +615,25 @@ class LocalizeRun:
         self.set_status(state="running", phase=PHASE_NAMES.get(phase, str(phase)), step=k, of=of, total=step.moved)
         self._publish_observation(obs, source)
 
+    def _posterior_radius(self):
+        """The Bayesian posterior's 95 % radius (mm) now, NaN for a mode without a posterior."""
+        post = getattr(self.controller, "posterior", None)
+        return float("nan") if post is None else float(post.radius(0.95)[0])
+
+    def _posterior_points(self):
+        """(points (k, 3) m, weights (k,)) of the posterior's most probable particles, or None."""
+        if getattr(self.controller, "posterior", None) is None:
+            return None
+        summary = self.controller.summary(0, points=POSTERIOR_MARKER_POINTS)
+        return np.asarray(summary["points_m"]), np.asarray(summary["weights"])
+
     def _publish_observation(self, obs, source):
         t = self.transport
         t.publish_cps(float(obs.cps_raw[0]), float(obs.cps_filtered[0]))
         if source is not None:
             t.publish_estimate([float(v) for v in source])
         t.publish_markers(self.markers.markers(obs.tip[0].numpy().astype(float), obs.axis[0].numpy().astype(float),
-                                               source))
+                                               source, self._posterior_points()))
 
     # -- the whole run ----------------------------------------------------------------------------
     def run(self):
@@ -768,11 +786,25 @@ class LocalizeRun:
         return summary
 
 
+def reading_counts(reading):
+    """The reading's raw counts and dwell for the Observation (the Bayesian modes' exact
+    likelihood), where the probe gives them: a reading without a positive dwell carries none, nor
+    does one of 0 counts at a positive rate (a probe that reports only a rate; as calibration.py)."""
+    dwell, counts = reading.dwell_s, reading.counts
+    if dwell is None or counts is None or not (dwell > 0) or (counts == 0 and reading.cps > 0):
+        return {}
+    return {"counts": [float(reading.counts)], "dwell_s": [float(dwell)]}
+
+
 def step_caps(setup, controller):
     """(phase I cap, phase II cap, total cap) in control steps: the protocol's caps (config/episodes.yaml,
     ~max_steps) and the controller's own (scan mode's step cap, a policy mode's Phase II cap); 0
-    for a phase the mode does not run (scan has no Phase II, drl no Phase I)."""
+    for a phase the mode does not run (scan has no Phase II, drl no Phase I). A mode judged by
+    probe time (``budgeted``: the Bayesian ones) has one budget that either phase may use."""
     s = setup
+    if getattr(controller, "budgeted", False):
+        total = min(s.max_steps, controller.section["max_steps"])
+        return (total if controller.use_scan else 0), total, total
     cap1 = min(s.max_phase1, s.max_steps, getattr(controller, "max_steps", None) or s.max_steps)
     if getattr(controller, "use_scan", True) is False:
         cap1 = 0

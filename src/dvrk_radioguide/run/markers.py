@@ -3,7 +3,9 @@
 ``RunMarkers`` keeps the tip path and the Phase I heat map of a run and gives, each step, the
 markers to show (``MarkerSpec``): the probe axis (arrow), the detection cone (atan(2r/l)), the
 tip path, the heat map (each Phase I reading 15 mm out along the axis it was read on, blue to
-red) and the estimated source. Positions in metres in the arm's base frame.
+red), the estimated source and, for the Bayesian modes, the posterior over the source (its most
+probable particles as a point cloud, the more probable the more opaque). Positions in metres in
+the arm's base frame.
 """
 import collections
 import math
@@ -76,8 +78,9 @@ class RunMarkers:
             self.heat_points.append(tuple((tip + HEAT_OFFSET_M * axis).tolist()))
             self.heat_values.append(cps_raw)
 
-    def markers(self, tip, axis, source=None):
-        """The markers to show now, for the probe at ``tip``/``axis`` and the estimate ``source``."""
+    def markers(self, tip, axis, source=None, posterior=None):
+        """The markers to show now, for the probe at ``tip``/``axis`` and the estimate ``source``;
+        ``posterior``: ``(points (k, 3) m, weights (k,))`` of the Bayesian modes, or None."""
         tip = np.asarray(tip, dtype=float)
         axis = np.asarray(axis, dtype=float)
         out = [MarkerSpec(0, "probe_axis", ARROW, (0.2, 0.6, 1.0, 1.0), (0.001, 0.002, 0.003),
@@ -96,4 +99,24 @@ class RunMarkers:
         if source is not None:
             out.append(MarkerSpec(4, "estimated_source", SPHERE, (1.0, 0.1, 0.1, 0.9), (0.004,) * 3, [], None,
                                   tuple(float(v) for v in source)))
+        if posterior is not None:
+            points, weights = posterior
+            cloud = posterior_cloud(points, weights)
+            if cloud is not None:
+                out.append(MarkerSpec(5, "posterior", SPHERE_LIST, (1, 1, 1, 1), (0.0015,) * 3, cloud[0], cloud[1],
+                                      None))
         return out
+
+
+def posterior_cloud(points, weights):
+    """The posterior's particles as (points, rgba colours) for a SPHERE_LIST: magenta, alpha from
+    0.15 (the least probable shown) to 1 (the most probable), finite points only; None if none."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    weights = np.asarray(weights, dtype=float).reshape(-1)
+    ok = np.isfinite(points).all(-1) & np.isfinite(weights)
+    if not ok.any():
+        return None
+    points, weights = points[ok], weights[ok]
+    top = weights.max()
+    alpha = 0.15 + 0.85 * (weights / top if top > 0 else np.ones_like(weights))
+    return ([tuple(p.tolist()) for p in points], [(0.85, 0.2, 0.85, float(a)) for a in alpha])

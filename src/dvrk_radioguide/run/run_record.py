@@ -233,11 +233,16 @@ def read_summary(folder_or_path):
 
 #: steps.csv columns: one row per control step that moved the arm, taken from the observation
 #: that followed the move (as the batched evaluation scores the pose after each step).
-STEP_COLUMNS = (
+#: The columns of records written before the reading's counts and the posterior were logged
+#: (``read_steps`` still reads them; the newer columns come back as NaN).
+STEP_COLUMNS_V1 = (
     ["step", "phase", "t_decision", "t_obs", "wall_decision", "decision_ms"]
     + ["q%d" % i for i in range(6)] + ["tip_x", "tip_y", "tip_z", "axis_x", "axis_y", "axis_z"]
     + ["cps_raw", "cps_filtered", "est_x", "est_y", "est_z", "est_angle_deg", "est_distance_mm", "localized"]
 )
+#: ... and the reading's raw counts and dwell (NaN where the probe gives none) and the Bayesian
+#: posterior's 95 % radius (mm; NaN for the modes without a posterior).
+STEP_COLUMNS = STEP_COLUMNS_V1 + ["counts", "dwell_s", "posterior_r95_mm"]
 
 #: Columns that are times in seconds (ROS time, wall clock).
 TIME_COLUMNS = ("t_decision", "t_obs", "wall_decision")
@@ -284,11 +289,13 @@ def read_steps(path):
     with open(path, newline="") as stream:
         reader = csv.reader(stream)
         header = next(reader)
-        if header != STEP_COLUMNS:
+        if header not in (STEP_COLUMNS, STEP_COLUMNS_V1):
             raise RunRecordError("%s: unexpected columns %s" % (path, header))
         rows = [[float(v) if v != "" else float("nan") for v in r] for r in reader]
-    data = np.array(rows, dtype=float).reshape(len(rows), len(STEP_COLUMNS))
-    return {c: data[:, i] for i, c in enumerate(STEP_COLUMNS)}
+    data = np.array(rows, dtype=float).reshape(len(rows), len(header))
+    out = {c: np.full(len(rows), np.nan) for c in STEP_COLUMNS}
+    out.update({c: data[:, i] for i, c in enumerate(header)})
+    return out
 
 
 def period_stats(times_s):

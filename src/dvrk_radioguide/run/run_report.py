@@ -2,7 +2,9 @@
 
 Panels: the probe-tip path (top view x-y and side view x-z, mm, PSM base frame) with the start,
 the end and the estimated source; the CPS raw and Kalman-filtered against the step with the
-Phase I / Phase II boundary; the Phase I scan grids (one per round, blurred values, peak marked).
+Phase I / Phase II boundary; the Phase I scan grids (one per round, blurred values, peak marked);
+where the record has them (the Bayesian modes, a probe that gives counts), the posterior's 95 %
+radius against the step and the counts of each reading.
 """
 import math
 import warnings
@@ -29,9 +31,13 @@ def write_report(path, steps, rounds=None, summary=None):
     rounds = list(rounds or [])
     summary = summary or {}
     n_grid = min(len(rounds), 6)
-    fig = plt.figure(figsize=(13, 8.5 if n_grid else 5.5))
-    rows = 2 if n_grid else 1
-    grid = fig.add_gridspec(rows, 6, height_ratios=[1.3, 1.0][:rows])
+    r95 = np.asarray(steps.get("posterior_r95_mm", []), dtype=float)
+    counts = np.asarray(steps.get("counts", []), dtype=float)
+    bayes_row = bool(np.isfinite(r95).any() or np.isfinite(counts).any())
+    ratios = [1.3] + ([1.0] if n_grid else []) + ([0.9] if bayes_row else [])
+    rows = len(ratios)
+    fig = plt.figure(figsize=(13, 3.0 + 2.7 * rows))
+    grid = fig.add_gridspec(rows, 6, height_ratios=ratios)
     ax_xy = fig.add_subplot(grid[0, 0:2])
     ax_xz = fig.add_subplot(grid[0, 2:4])
     ax_cps = fig.add_subplot(grid[0, 4:6])
@@ -82,6 +88,29 @@ def write_report(path, steps, rounds=None, summary=None):
         ax.set_ylabel("pitch (deg)", fontsize=7)
         ax.tick_params(labelsize=6)
         fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04).ax.tick_params(labelsize=6)
+
+    if bayes_row:
+        step_all = np.asarray(steps.get("step", np.arange(len(r95))), dtype=float)
+        ax_r = fig.add_subplot(grid[rows - 1, 0:3])
+        ok = np.isfinite(r95)
+        if ok.any():
+            ax_r.semilogy(step_all[ok], r95[ok], "-", color="tab:purple", lw=1.2)
+            ax_r.axhline(5.0, color="0.6", ls=":", lw=1, label="5 mm")
+            ax_r.legend(fontsize=7, loc="best")
+        ax_r.set_xlabel("step")
+        ax_r.set_ylabel("95 % radius (mm)")
+        ax_r.set_title("posterior over the source: 95 % radius")
+        ax_r.grid(True, alpha=0.3)
+        ax_k = fig.add_subplot(grid[rows - 1, 3:6])
+        ok = np.isfinite(counts)
+        if ok.any():
+            ax_k.vlines(step_all[ok], 0.0, counts[ok], color="tab:orange", lw=0.8)
+            ax_k.set_title("counts per reading (%d in all)" % int(np.nansum(counts)))
+        else:
+            ax_k.set_title("counts per reading (the probe gave none)")
+        ax_k.set_xlabel("step")
+        ax_k.set_ylabel("counts")
+        ax_k.grid(True, alpha=0.3)
 
     title = "mode %s: %s" % (summary.get("mode", "?"), summary.get("outcome", "?"))
     if summary.get("abort_reason"):

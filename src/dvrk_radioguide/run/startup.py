@@ -106,7 +106,12 @@ class RunSetup:
                                              psm_model.JOINT_UPPER.tolist()))
         self.max_phase1 = run_protocol.max_phase1_steps
         self.max_phase2 = run_protocol.max_phase2_steps
-        self.max_steps = p["max_steps"] if p["max_steps"] > 0 else self.max_phase1 + self.max_phase2
+        if getattr(MODES[self.mode], "budgeted", False):
+            # A mode judged by probe time (the Bayesian ones): one budget for the run, no phase caps.
+            self.max_phase1 = self.max_phase2 = run_protocol.budget_steps
+            self.max_steps = p["max_steps"] if p["max_steps"] > 0 else run_protocol.budget_steps
+        else:
+            self.max_steps = p["max_steps"] if p["max_steps"] > 0 else self.max_phase1 + self.max_phase2
 
         # The controller's belief about the probe: the evaluation's noise settings by name, on the
         # probe's own file (~probe_config: a calibrated probe) or config/probe.yaml.

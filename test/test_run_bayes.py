@@ -1,0 +1,56 @@
+"""The Bayesian mode on the robot path without ROS: the run (run/localize_run.py) on the fake
+transport (a fake clock, the pure mock PSM, the simulated probe counting photons), end to end.
+
+The probe gives Poisson counts (``ProbeReading``'s counts and dwell); the run feeds them to the
+controller through the ObservationBuilder, follows the mode's own step budget, and records the
+counts and the posterior's radius per step, the posterior as a point cloud among the markers and
+in report.png.
+"""
+import numpy as np
+
+from dvrk_radioguide.run.localize_run import reading_counts, step_caps
+from dvrk_radioguide.run.markers import SPHERE_LIST
+from dvrk_radioguide.run.outcomes import EXIT_LOCALIZED
+from dvrk_radioguide.run.transport import Reading
+from dvrk_radioguide.sim.episodes import EpisodeSetup
+
+from run_support import TARGET, Run, keep_torch_threads, record_is_complete  # noqa: F401 - keep_torch_threads: autouse
+
+SETUP = EpisodeSetup.from_config()
+RADIUS_M = 1e-3 * SETUP.radius_mm
+
+
+def test_a_bayes_run_with_poisson_counts_localises_end_to_end(tmp_path):
+    """The nominal target (45 mm from the start tip, 30 deg off its axis) at the calibration
+    activity, Poisson counting at 10 Hz: the mode must declare the source found from its posterior
+    alone, with the tip truly within the success radius, inside its 300 s budget. The searcher's
+    evaluation at 30 mm spread (of which the nominal target is the centre) reaches that in most
+    runs within a minute; this seeded run must simply do what the method is for."""
+    r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, fake={"noise": "poisson", "seed": 3})
+    assert step_caps(r.setup, r.run.controller) == (0, SETUP.budget_steps, SETUP.budget_steps)
+    assert r.go() == EXIT_LOCALIZED
+    s = r.summary
+    assert s["mode"] == "bayes" and s["outcome"] == "localized" and s["phase1_steps"] == 0
+    assert s["phase2_steps"] <= SETUP.budget_steps
+    assert np.linalg.norm(np.array(s["final_tip_position"]) - TARGET) <= RADIUS_M
+    assert record_is_complete(r.run.record_dir)
+    steps = r.steps
+    # the counts the probe sent are in the record, whole numbers over 0.1 s dwells, and they
+    # agree with the raw rate; the posterior shrank from the prior's tens of mm to a few mm
+    counts, dwell = steps["counts"], steps["dwell_s"]
+    assert np.all(np.isfinite(counts)) and np.all(counts == np.round(counts)) and np.allclose(dwell, 0.1)
+    np.testing.assert_allclose(counts / dwell, steps["cps_raw"], rtol=1e-9)
+    r95 = steps["posterior_r95_mm"]
+    assert r95[0] > 20.0 and r95[-1] < 5.0
+    # the posterior is among the markers: a point cloud
+    last = r.fake.markers[-1]
+    cloud = [m for m in last if m.ns == "posterior"]
+    assert len(cloud) == 1 and cloud[0].kind == SPHERE_LIST and len(cloud[0].points) > 10
+
+
+def test_a_reading_s_counts_reach_the_observation_only_where_the_probe_gives_them():
+    assert reading_counts(Reading(1.0, 30.0, 3.0, 0.1)) == {"counts": [3.0], "dwell_s": [0.1]}
+    assert reading_counts(Reading(1.0, 0.0, 0.0, 0.1)) == {"counts": [0.0], "dwell_s": [0.1]}
+    # a rate without counts (a probe that gives none), or no dwell: the controller derives them
+    assert reading_counts(Reading(1.0, 0.8, 0.0, 0.1)) == {}
+    assert reading_counts(Reading(1.0, 30.0, 3.0, 0.0)) == {}
