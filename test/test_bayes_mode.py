@@ -1,0 +1,166 @@
+"""The bayes and hybrid_bayes modes: the stop rule, the node-facing outputs, a seeded evaluation."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dvrk_radioguide.sim import episodes
+from dvrk_radioguide.control.controller import Observation
+from dvrk_radioguide.control.bayes_mode import SECTIONS as BAYES_SECTIONS
+from dvrk_radioguide.control.enveloped import EnvelopedController
+from dvrk_radioguide.control.modes import MODES, SCHEMAS, controller_config, make_controller
+from dvrk_radioguide.control.safety import load_safety_config
+from dvrk_radioguide.sim.evaluation import (END_FAULT, END_REFUSED, EpisodeResults, anytime, run_episodes, score,
+                                            time_budget_for)
+from dvrk_radioguide.sim.simulator import default_kinematics
+
+torch.set_num_threads(1)
+
+KIN = default_kinematics(torch.float64, "cpu")
+SETUP = episodes.EpisodeSetup.from_config()
+
+
+def config(**sections):
+    cfg = controller_config()
+    for name, values in sections.items():
+        cfg[name] = dict(cfg[name], **values)
+    return cfg
+
+
+def observation(q, cps, counts=None):
+    q = torch.as_tensor(q, dtype=torch.float64).reshape(-1, 6)
+    tip, axis = KIN.probe_tip_axis(q)
+    n = q.shape[0]
+    cps = torch.as_tensor(cps, dtype=torch.float64).reshape(n)
+    return Observation(q, torch.zeros_like(q), tip, axis, cps, cps.clone(), torch.zeros(n, dtype=torch.long),
+                       None if counts is None else torch.as_tensor(counts, dtype=torch.float64).reshape(n), None)
+
+
+def test_the_stop_rule_never_declares_from_the_prior_alone():
+    """A pre-operative estimate 1 mm in front of the start tip with a 0.5 mm uncertainty: the prior
+    alone puts nearly all its mass within the stop radius of the tip. With readings that carry
+    nothing (none arrive), the controller must not declare, however long it holds there."""
+    setting = SETUP.noise_setting("poisson")
+    q0 = torch.as_tensor(SETUP.start_q).reshape(1, 6)
+    tip, axis = KIN.probe_tip_axis(q0)
+    point = (tip + 0.001 * axis)[0].tolist()
+    cfg = config(bayes_prior={"point_base_m": point, "point_sigma_mm": 0.5, "min_depth_mm": -1000.0})
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise, config=cfg)
+    obs = observation(q0, float("nan"))
+    ctl.reset(obs)
+    assert float(ctl.posterior.mass_within(tip, 4.0)[0]) > 0.99
+    for _ in range(60):
+        dec = ctl.act(observation(obs.q, float("nan")))
+        assert not bool(dec.localized[0])
+        obs = observation(dec.q_setpoint, float("nan"))
+    assert int(ctl.posterior.readings[0]) == 0
+
+
+def test_counts_from_the_observation_are_used_and_derived_without_them():
+    setting = SETUP.noise_setting("poisson")
+    q0 = torch.as_tensor(SETUP.start_q).reshape(1, 6)
+    given = make_controller("bayes", 1, KIN, setting.params, setting.noise)
+    derived = make_controller("bayes", 1, KIN, setting.params, setting.noise)
+    # the same reading either as counts + dwell or as cps = counts / dwell: the same posterior
+    a = observation(q0, 30.0, counts=3.0)._replace(dwell_s=torch.tensor([0.1], dtype=torch.float64))
+    b = observation(q0, 30.0)
+    given.reset(a)
+    derived.reset(b)
+    assert float(given.posterior.total_counts[0]) == 3.0 == float(derived.posterior.total_counts[0])
+    assert torch.equal(given.posterior.lw, derived.posterior.lw)
+    # an observation's own dwell is the one used
+    c = make_controller("bayes", 1, KIN, setting.params, setting.noise)
+    c.reset(observation(q0, 30.0, counts=6.0)._replace(dwell_s=torch.tensor([0.2], dtype=torch.float64)))
+    assert float(c.posterior.h_stats[0, 0, 1]) == pytest.approx(0.2)
+
+
+def test_what_the_node_reads():
+    setting = SETUP.noise_setting("poisson")
+    q0 = torch.as_tensor(SETUP.start_q).reshape(1, 6)
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise)
+    ctl.reset(observation(q0, 0.0))
+    summary = ctl.summary(0, points=50)
+    assert len(summary["mean_m"]) == 3 and np.asarray(summary["cov_mm2"]).shape == (3, 3)
+    assert np.asarray(summary["points_m"]).shape == (50, 3) and len(summary["weights"]) == 50
+    assert summary["radius95_mm"] > 10.0  # the prior: tens of mm
+    lo, hi = summary["activity_range"]
+    assert cfgval("activity_min") <= lo < summary["activity"] < hi <= cfgval("activity_max")
+    est = ctl.estimate
+    assert tuple(est.source.shape) == (1, 3) and bool(ctl.has_estimate[0])
+    assert float(est.sigma_mm[0]) == pytest.approx(math.sqrt(np.trace(np.asarray(summary["cov_mm2"]))), rel=1e-9)
+
+
+def cfgval(key):
+    return controller_config()["bayes_prior"][key]
+
+
+def test_a_seeded_evaluation_finds_strong_sources():
+    """Poisson counting at activity 20 (the source 20 times the calibration source), sources within
+    10 mm (sd) of the nominal target 45 mm from the start tip: there a 0.1 s reading holds about one
+    count from the source against 0.03 from the background, so within the 30 s budget the readings
+    carry hundreds of nats about the source, and a searcher that uses them must reach every source
+    (the arm can: all targets are reachable by construction). Floor: 7 of 8 within 5 mm in 30 s,
+    none declared in the wrong place (one miss allowed for a source the 30 s do not reach)."""
+    setting = SETUP.noise_setting("poisson", activity_scale=20.0)
+    res = run_episodes("bayes", 10.0, 8, seed=0, noise_setting=setting, setup=SETUP, batch_size=8, time_budget_s=30.0)
+    row = score(res, "bayes", 10.0)
+    assert row["successes"] >= 7, row
+    assert row["selfstop_false"] == 0
+    assert not np.any((res.end_reason == END_FAULT) | (res.end_reason == END_REFUSED))
+
+
+def test_hybrid_bayes_scans_first_then_searches():
+    setting = SETUP.noise_setting("paper")
+    res = run_episodes("hybrid_bayes", 30.0, 4, seed=0, noise_setting=setting, setup=SETUP, batch_size=4,
+                       time_budget_s=15.0)
+    # Phase I: at least the paper's two rounds of 26 steps, then Phase II steps
+    assert np.all(res.phase1_steps >= 52) and np.all(res.phase2_steps >= 1)
+    assert not np.any(res.end_reason == END_FAULT)
+
+
+# -- the registry, the envelope, the budget and the anytime figures ------------------------------------
+
+@pytest.mark.parametrize("mode", ["bayes", "hybrid_bayes"])
+def test_the_modes_are_in_the_registry_behind_the_envelope_and_plan_inside_its_box(mode):
+    assert MODES[mode].mode == mode and set(BAYES_SECTIONS) <= set(SCHEMAS)
+    setting = SETUP.noise_setting("poisson", activity_scale=4.0)
+    # a smaller box than the shipped one: the planner must use the section the envelope enforces
+    section = dict(load_safety_config(), box_side_m=0.04)
+    ctl = make_controller(mode, 1, KIN, setting.params, setting.noise, safety=section)
+    assert isinstance(ctl, EnvelopedController) and type(ctl.inner) is MODES[mode]
+    assert ctl.inner._box_cfg["box_side_m"] == 0.04
+    q0 = torch.as_tensor(SETUP.start_q).reshape(1, 6)
+    rng = np.random.default_rng(0)
+    obs = observation(q0, 0.0)
+    ctl.reset(obs)
+    for _ in range(60 if mode == "bayes" else 80):
+        dec = ctl.act(obs)
+        obs = observation(dec.q_setpoint, float(rng.poisson(0.3)) / 0.1)
+    assert not bool(ctl.refused[0])
+    # every goal the planner chose lies inside the box (less its margin), so the envelope never
+    # had to stop the arm against a wall
+    assert bool(ctl.envelope.in_box(obs.tip)[0])
+
+
+def test_a_time_budget_ends_the_episodes_of_a_bayesian_mode():
+    setting = SETUP.noise_setting("poisson")
+    res = run_episodes("bayes", 50.0, 2, seed=0, noise_setting=setting, setup=SETUP, batch_size=2, time_budget_s=1.0)
+    assert res.time_budget_s == 1.0 and np.all(res.steps <= 10) and np.all(res.phase1_steps == 0)
+    row = score(res, "bayes", 50.0)
+    assert set(row["success_by_s"]) == {"30", "60", "120", "300"}
+    assert time_budget_for("bayes", None, SETUP) == pytest.approx(0.1 * SETUP.budget_steps)
+    assert time_budget_for("hybrid", None, SETUP) is None  # the paper's step rule
+
+
+def test_the_anytime_figures_count_hits_by_probe_time():
+    res = EpisodeResults(targets=np.zeros((5, 3)), success=np.array([True, True, True, False, True]),
+                         hit_phase1=np.zeros(5, int), hit_phase2=np.zeros(5, int), declared=np.zeros(5, bool),
+                         declared_distance_mm=np.zeros(5), end_reason=np.zeros(5, int), steps=np.zeros(5, int),
+                         phase1_steps=np.zeros(5, int), phase2_steps=np.zeros(5, int), min_distance_mm=np.zeros(5),
+                         cycles=0, wall_s=0.0, hit_steps=np.array([300, 600, 3000, 0, 1201]), control_period_s=0.1)
+    fig = anytime(res)
+    # hits at 30 s, 60 s, 300 s (exactly at the limit: counts) and 120.1 s; one run never hit
+    assert fig["success_by_s"] == {"30": 0.2, "60": 0.4, "120": 0.4, "300": 0.8}
+    assert fig["median_time_to_success_s"] == pytest.approx(0.5 * (60.0 + 120.1))
+    assert fig["t50_s"] == pytest.approx(120.1)
