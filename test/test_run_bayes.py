@@ -4,14 +4,22 @@ transport (a fake clock, the pure mock PSM, the simulated probe counting photons
 The probe gives Poisson counts (``ProbeReading``'s counts and dwell); the run feeds them to the
 controller through the ObservationBuilder, follows the mode's own step budget, and records the
 counts and the posterior's radius per step, the posterior as a point cloud among the markers and
-in report.png.
+in report.png; its decisions are bit-identical to the batched evaluation's controller fed the
+same observations.
 """
 import numpy as np
+import torch
 
+from dvrk_radioguide.control.controller import Observation
+from dvrk_radioguide.control.enveloped import EnvelopedController
+from dvrk_radioguide.control.modes import MODES
+from dvrk_radioguide.robot.batched_kinematics import BatchedPsmKinematics
+from dvrk_radioguide.robot.kinematics import PsmKinematics
 from dvrk_radioguide.run.localize_run import reading_counts, step_caps
 from dvrk_radioguide.run.markers import SPHERE_LIST
-from dvrk_radioguide.run.outcomes import EXIT_LOCALIZED
+from dvrk_radioguide.run.outcomes import EXIT_LOCALIZED, EXIT_NOT_LOCALIZED
 from dvrk_radioguide.run.transport import Reading
+from dvrk_radioguide.sim import evaluation
 from dvrk_radioguide.sim.episodes import EpisodeSetup
 
 from run_support import TARGET, Run, keep_torch_threads, record_is_complete  # noqa: F401 - keep_torch_threads: autouse
@@ -54,3 +62,37 @@ def test_a_reading_s_counts_reach_the_observation_only_where_the_probe_gives_the
     # a rate without counts (a probe that gives none), or no dwell: the controller derives them
     assert reading_counts(Reading(1.0, 0.8, 0.0, 0.1)) == {}
     assert reading_counts(Reading(1.0, 30.0, 3.0, 0.0)) == {}
+
+
+def _copy(value):
+    return type(value)(*[v.clone() if torch.is_tensor(v) else v for v in value])
+
+
+def test_the_run_decides_exactly_as_the_evaluation_s_bayes_controller(tmp_path):
+    """The node's controller and the batched evaluation's, fed the same observations (counts and
+    dwell included), make bit-identical decisions: the same object at batch 1."""
+    r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, max_steps=80, fake={"noise": "poisson", "seed": 3})
+    controller = r.run.controller
+    assert isinstance(controller, EnvelopedController) and type(controller.inner) is MODES["bayes"]
+    seen = []
+    reset, act = controller.reset, controller.act
+
+    def spy_reset(obs, mask=None):
+        seen.append((_copy(obs), None))
+        return reset(obs, mask)
+
+    def spy_act(obs):
+        decision = act(obs)
+        seen.append((_copy(obs), _copy(decision)))
+        return decision
+
+    controller.reset, controller.act = spy_reset, spy_act
+    assert r.go() in (EXIT_LOCALIZED, EXIT_NOT_LOCALIZED)
+    assert len(seen) > 10 and all(o.counts is not None for o, _ in seen)
+    kin = BatchedPsmKinematics.from_kinematics(PsmKinematics.from_config(), dtype=torch.float64, device="cpu")
+    fresh = evaluation.make_mode_controller("bayes", 1, kin, SETUP.noise_setting("poisson"), "cpu")
+    fresh.reset(seen[0][0])
+    for obs, decision in seen[1:]:
+        again = fresh.act(Observation(*obs))
+        for name, a, b in zip(decision._fields, decision, again):
+            assert torch.equal(torch.as_tensor(a), torch.as_tensor(b)), name
