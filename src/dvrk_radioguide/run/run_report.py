@@ -64,7 +64,7 @@ def write_report(path, steps, rounds=None, summary=None):
         ax_cps.plot(step, steps["cps_raw"], ".", ms=3, color="tab:orange", label="raw")
         ax_cps.plot(step, steps["cps_filtered"], "-", lw=1.2, color="tab:blue", label="Kalman filtered")
         b = _phase_boundary(steps.get("phase", []))
-        if b is not None:
+        if b is not None and b > 0:  # (a run that is all Phase II has no boundary to show)
             ax_cps.axvline(step[b] - 0.5, color="k", ls="--", lw=1, label="phase I | phase II")
     ax_cps.set_xlabel("step")
     ax_cps.set_ylabel("CPS")
