@@ -18,6 +18,8 @@ from dvrk_radioguide.robot.kinematics import PsmKinematics
 from dvrk_radioguide.run.localize_run import reading_counts, step_caps
 from dvrk_radioguide.run.markers import SPHERE_LIST
 from dvrk_radioguide.run.outcomes import EXIT_LOCALIZED, EXIT_NOT_LOCALIZED
+from dvrk_radioguide.run.params import read_params
+from dvrk_radioguide.run.startup import RunSetup
 from dvrk_radioguide.run.transport import Reading
 from dvrk_radioguide.sim import evaluation
 from dvrk_radioguide.sim.episodes import EpisodeSetup
@@ -55,6 +57,17 @@ def test_a_bayes_run_with_poisson_counts_localises_end_to_end(tmp_path):
     last = r.fake.markers[-1]
     cloud = [m for m in last if m.ns == "posterior"]
     assert len(cloud) == 1 and cloud[0].kind == SPHERE_LIST and len(cloud[0].points) > 10
+
+
+def test_without_mode_or_noise_the_node_runs_bayes_on_poisson_counts():
+    """A user who gives no ~mode gets the mode that measures best with a real probe, believing the
+    probe counts photons; the paper's modes keep the probe file's noise (their reproduction), and
+    an explicit ~noise always wins."""
+    setup = RunSetup(read_params({}))
+    assert setup.mode == "bayes" and setup.noise.kind == "poisson"
+    assert RunSetup(read_params({"mode": "hybrid_bayes"})).noise.kind == "poisson"
+    assert RunSetup(read_params({"mode": "scan"})).noise.kind == "paper"  # config/probe.yaml's kind
+    assert RunSetup(read_params({"noise": "paper"})).noise.kind == "paper"
 
 
 def test_a_reading_s_counts_reach_the_observation_only_where_the_probe_gives_them():

@@ -21,7 +21,7 @@ def main():
     lockstep.join()  # before any topic; does nothing unless the bench runs a lockstep clock
     code = run_localization(rospy.get_param("~", {}), bool(rospy.get_param("/use_sim_time", False)),
                             rospy.get_param("/sim_clock/step", 0.005), RosTransport.for_setup,
-                            startup_failed=startup_failed, warn=lambda text: rospy.logwarn("%s: %s" % (NAME, text)),
+                            startup_failed=startup_failed,
                             read=read_calibration_params, run_class=CalibrationRun, name=NAME)
     rospy.signal_shutdown("%s finished" % NAME)
     raise SystemExit(code)

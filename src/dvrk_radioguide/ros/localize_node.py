@@ -316,7 +316,6 @@ def main():
     lockstep.join()  # before any topic; does nothing unless the bench runs a lockstep clock
     code = run_localization(rospy.get_param("~", {}), bool(rospy.get_param("/use_sim_time", False)),
                             rospy.get_param("/sim_clock/step", 0.005), RosTransport.for_setup,
-                            startup_failed=startup_failed,
-                            warn=lambda text: rospy.logwarn("hybrid_localize: %s" % text))
+                            startup_failed=startup_failed)
     rospy.signal_shutdown("hybrid_localize finished")
     raise SystemExit(code)

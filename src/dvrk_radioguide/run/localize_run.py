@@ -815,7 +815,7 @@ def step_caps(setup, controller):
 
 
 def run_localization(private, use_sim_time, clock_step, make_transport, startup_failed=None, say=_print,
-                     input_fn=None, console=None, warn=None, read=read_params, run_class=LocalizeRun,
+                     input_fn=None, console=None, read=read_params, run_class=LocalizeRun,
                      name="hybrid_localize"):
     """The node from its private parameters to its exit code.
 
@@ -829,7 +829,7 @@ def run_localization(private, use_sim_time, clock_step, make_transport, startup_
     try:
         params = read(private, use_sim_time, float(clock_step))
         started = time.monotonic()
-        setup = RunSetup(params) if warn is None else RunSetup(params, warn)
+        setup = RunSetup(params)
         transport = make_transport(setup)
         run = run_class(setup, transport, say=say, input_fn=input_fn, console=console,
                         setup_s=time.monotonic() - started)

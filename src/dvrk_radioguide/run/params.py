@@ -46,7 +46,7 @@ _JOINTS_FIX = ('_{name}:="[0, 0, 0.1, 0, 0, 0]" (rad, rad, m, rad, rad, rad) or 
 #: reading_timeout and stream_margin depend on the clock (and max_cp_age on max_js_age).
 PARAMS = collections.OrderedDict([
     ("arm", Field(str, "PSM1", "arm namespace: PSM1, PSM2, PSM3")),
-    ("mode", Field(str, "", "hybrid, scan or drl (empty: hybrid if its policy is shipped, else scan)")),
+    ("mode", Field(str, "", "bayes, hybrid_bayes, hybrid, scan or drl (empty: bayes, the best under Poisson counting)")),
     ("rate", Field(float, 10.0, "decisions per second (Hz)", 0.1, 1000.0)),
     ("servo_rate", Field(float, 100.0, "servo_jp setpoints per second (Hz)", 1.0, 5000.0)),
     ("config", Field(str, "", "controller config (default config/controller.yaml)")),
@@ -64,7 +64,7 @@ PARAMS = collections.OrderedDict([
     ("probe_config", Field(str, "", "the probe's model, noise and filter (default config/probe.yaml; a file written "
                                     "by calibrate_probe.py)")),
     ("noise", Field(str, "", "the controller's belief about the probe noise: paper, poisson or none "
-                             "(empty: config/probe.yaml's)", choices=("", "paper", "poisson", "none"),
+                             "(empty: poisson for the Bayesian modes, the probe file's kind for the paper's)", choices=("", "paper", "poisson", "none"),
                     fix="_noise:=poisson (honest for a real probe), paper or none")),
     ("activity_scale", Field(float, None, "believed activity scale", 0.0, 1e6, optional=True)),
     ("background_scale", Field(float, None, "believed background scale", 0.0, 1e6, optional=True)),

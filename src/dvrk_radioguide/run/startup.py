@@ -13,7 +13,6 @@ Bad input raises ``StartupError`` with one message naming the problem and its fi
 ``startup_message`` turns either into the one line the node prints before it exits 2.
 """
 import os
-import sys
 
 import numpy as np
 import torch
@@ -41,22 +40,21 @@ _CHECK_Q = (psm_model.HOME_JP, np.array([0.3, -0.2, 0.15, 0.5, 0.3, -0.4]),
             np.array([-0.5, 0.4, 0.05, -1.0, -0.6, 0.7]))
 
 
-def _stderr_warning(text):
-    sys.stderr.write("hybrid_localize: %s\n" % text)
+#: The mode when ~mode is not given: the one that measures best under Poisson counting, the
+#: statistics of a real probe (docs/results_poisson.md: bayes finds the source in 56-81 % of the
+#: runs within 300 s where the paper's hybrid finds it in 0-3 %).
+DEFAULT_MODE = "bayes"
+
+#: The noise belief when ~noise is not given, for the modes whose likelihood is of the raw counts:
+#: a real probe counts photons. The paper's modes keep the probe file's kind (their reproduction).
+COUNTING_NOISE = "poisson"
 
 
-def default_mode(warn=_stderr_warning):
-    """hybrid when it is registered and its policy file is there; else scan, with a warning."""
-    if "hybrid" in MODES:
-        try:
-            path = controller_config(None)["hybrid"]["policy_path"]
-            path = paths.resolve(path)
-        except (KeyError, ValueError):
-            path = None
-        if path and os.path.isfile(path):
-            return "hybrid"
-        warn("no ~mode given and the hybrid policy %s is not there: running scan mode" % path)
-    return "scan"
+def default_noise(mode, probe_config):
+    """The controller's noise belief when ~noise is empty."""
+    if getattr(MODES[mode], "budgeted", False):
+        return COUNTING_NOISE
+    return NoiseModel.from_config(probe_config).kind
 
 
 def _existing(path, what, fix):
@@ -77,15 +75,14 @@ def startup_message(message, limit=700):
 
 
 class RunSetup:
-    """The checked set-up of one run; see the module docstring. ``warn(text)`` takes a warning
-    that is no error (the default mode falling back to scan)."""
+    """The checked set-up of one run; see the module docstring."""
 
-    def __init__(self, params, warn=_stderr_warning):
+    def __init__(self, params):
         torch.set_num_threads(1)  # 2 threads were 5x slower on a shared 2-core machine
         self.params = p = params
         self.arm_name = p["arm"]
         self.frame = "%s_base" % self.arm_name
-        self.mode = p["mode"] or default_mode(warn)
+        self.mode = p["mode"] or DEFAULT_MODE
         if self.mode not in MODES:
             raise StartupError("parameter ~mode: %r is not available. Fix: one of %s"
                                % (self.mode, ", ".join(sorted(MODES))))
@@ -118,7 +115,7 @@ class RunSetup:
         self.probe_config = p["probe_config"] or paths.config_file("probe.yaml")
         _existing(self.probe_config, "the probe config (~probe_config)", "give the file calibrate_probe.py wrote, "
                   "or leave it empty for config/probe.yaml")
-        noise_name = p["noise"] or NoiseModel.from_config(self.probe_config).kind
+        noise_name = p["noise"] or default_noise(self.mode, self.probe_config)
         act, bg = p["activity_scale"], p["background_scale"]
         if noise_name in protocol.NOISE_NAMES:
             setting = run_protocol.noise_setting(noise_name, act, bg, None, probe_config=self.probe_config)
