@@ -73,7 +73,7 @@ SITUATIONS = {
     "FAULT (FAULT)": faulted,
 }
 
-# What the dVRK 2.2 console does (shared/dvrk_interface.md), written here independently of the
+# What the dVRK 2.2 console does (its operating-state machine as observed), written here independently of the
 # module's tables: (situation, command) -> (state, is_homed, is_busy) afterwards, for every pair
 # the console accepts. Every other pair must answer with the console's warning and change nothing.
 ACCEPTED_OUTCOMES = {
