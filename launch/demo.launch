@@ -1,9 +1,10 @@
 <!-- `make demo`: the localisation node against the mock PSM and the simulated gamma probe.
      Ends when the node ends (required). The node's record folder (summary.json, run.bag,
      report.png) goes under record_dir.
-     roslaunch dvrk_radioguide demo.launch target:="0.02 0.01 -0.225" mode:=scan auto_confirm:=true
-     Arguments: target (x y z, m, PSM1 base frame), mode (hybrid|scan|drl; empty: the node's
-     default), auto_confirm (answer every prompt yes: only on the mock), rate (decisions, Hz),
+     roslaunch dvrk_radioguide demo.launch target:="0.02 0.01 -0.225" mode:=scan noise:=paper auto_confirm:=true
+     Arguments: target (x y z, m, PSM1 base frame), mode (bayes|hybrid_bayes|hybrid|scan|drl;
+     empty: the node's default, bayes), noise (poisson: a probe counting photons, the default;
+     paper: the paper's near-noiseless setting, for its modes), auto_confirm (answer every prompt yes: only on the mock), rate (decisions, Hz),
      rviz (open config/radioguide.rviz), record_dir, noise, sim_time + speed (simulated time,
      `speed` x real time), lockstep (with sim_time: time advances when every node has done its
      step, at most max_speed x real time, 0: as fast as they go), max_steps (0: the evaluation's caps), probe_rate (simulated probe
@@ -22,7 +23,7 @@
   <arg name="rate" default="10.0"/>
   <arg name="rviz" default="false"/>
   <arg name="record_dir" default="$(env HOME)/.ros/dvrk_radioguide/runs"/>
-  <arg name="noise" default="paper"/>
+  <arg name="noise" default="poisson"/>
   <arg name="sim_time" default="false"/>
   <arg name="speed" default="1.0"/>
   <arg name="lockstep" default="false"/>
