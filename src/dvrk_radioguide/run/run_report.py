@@ -92,7 +92,7 @@ def write_report(path, steps, rounds=None, summary=None):
     if bayes_row:
         step_all = np.asarray(steps.get("step", np.arange(len(r95))), dtype=float)
         ax_r = fig.add_subplot(grid[rows - 1, 0:3])
-        ok = np.isfinite(r95)
+        ok = np.isfinite(r95) & (r95 > 0)  # (a log scale: a radius of 0 has no place on it)
         if ok.any():
             ax_r.semilogy(step_all[ok], r95[ok], "-", color="tab:purple", lw=1.2)
             ax_r.axhline(5.0, color="0.6", ls=":", lw=1, label="5 mm")
@@ -105,6 +105,7 @@ def write_report(path, steps, rounds=None, summary=None):
         ok = np.isfinite(counts)
         if ok.any():
             ax_k.vlines(step_all[ok], 0.0, counts[ok], color="tab:orange", lw=0.8)
+            ax_k.set_ylim(0.0, max(1.0, float(np.nanmax(counts))) * 1.05)  # (all zeros: still a scale)
             ax_k.set_title("counts per reading (%d in all)" % int(np.nansum(counts)))
         else:
             ax_k.set_title("counts per reading (the probe gave none)")
