@@ -33,6 +33,9 @@
        probe's model file (empty: config/probe.yaml) -->
   <arg name="instrument" default="PROGRASP_FORCEPS:420093"/>
   <arg name="probe_config" default=""/>
+  <!-- the simulated source's activity relative to the paper's calibration source (empty: the
+       probe's model file) -->
+  <arg name="activity_scale" default=""/>
   <param name="/use_sim_time" value="$(arg sim_time)"/>
   <!-- Set before any node starts, so that each one knows it must join the lockstep (which it
        does only on simulated time). -->
@@ -55,5 +58,6 @@
     <param name="seed" value="$(arg seed)"/>
     <param name="rate" value="$(arg probe_rate)"/>
     <param if="$(eval probe_config != '')" name="probe_config" value="$(arg probe_config)"/>
+    <param if="$(eval activity_scale != '')" name="activity_scale" type="double" value="$(arg activity_scale)"/>
   </node>
 </launch>

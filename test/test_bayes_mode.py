@@ -12,7 +12,7 @@ from dvrk_radioguide.control.enveloped import EnvelopedController
 from dvrk_radioguide.control.modes import MODES, SCHEMAS, controller_config, make_controller
 from dvrk_radioguide.control.safety import load_safety_config
 from dvrk_radioguide.sim.evaluation import (END_FAULT, END_REFUSED, EpisodeResults, anytime, run_episodes, score,
-                                            time_budget_for)
+                                            step_caps_for, time_budget_for)
 from dvrk_radioguide.sim.simulator import default_kinematics
 
 torch.set_num_threads(1)
@@ -151,6 +151,13 @@ def test_a_time_budget_ends_the_episodes_of_a_bayesian_mode():
     assert set(row["success_by_s"]) == {"30", "60", "120", "300"}
     assert time_budget_for("bayes", None, SETUP) == pytest.approx(0.1 * SETUP.budget_steps)
     assert time_budget_for("hybrid", None, SETUP) is None  # the paper's step rule
+    # How an episode is cut and scored, shared with the ROS-stack evaluation: a budgeted mode has
+    # the budget alone, the paper's modes their phase caps (and a total cap only when given).
+    budget = SETUP.budget_steps
+    assert step_caps_for("bayes", SETUP) == (budget, budget, budget, pytest.approx(0.1 * budget))
+    assert step_caps_for("hybrid_bayes", SETUP, 20.0) == (200, 200, 200, 20.0)
+    assert step_caps_for("hybrid", SETUP) == (SETUP.max_phase1_steps, SETUP.max_phase2_steps, None, None)
+    assert step_caps_for("scan", SETUP, 20.0) == (SETUP.max_phase1_steps, SETUP.max_phase2_steps, 200, 20.0)
 
 
 def test_the_anytime_figures_count_hits_by_probe_time():

@@ -317,8 +317,13 @@ def test_score_record_like_the_evaluation():
     assert sc["success"] and sc["hit_phase1"] == 2 and sc["hit_phase2"] == 1
     assert sc["declared"] and sc["declared_distance_mm"] == pytest.approx(1.0)
     assert sc["end_reason"] == END_DONE and sc["min_distance_mm"] == pytest.approx(1.0)
+    assert sc["hit_steps"] == 3  # probe time of the hit, in control steps of both phases
     # The Phase II cap: a hit after it does not count.
     assert not score_record(s, steps, target, [0, 0, -0.14], max_phase2_steps=0)["success"]
+    # A mode judged by probe time: one budget over both phases (no phase caps), as run_episodes.
+    budget = dict(max_phase1_steps=2, max_phase2_steps=2)
+    assert score_record(s, steps, target, [0, 0, -0.14], max_steps=3, **budget)["hit_steps"] == 3
+    assert not score_record(s, steps, target, [0, 0, -0.14], max_steps=2, **budget)["success"]
     capped = _summary(outcome="not_localized", abort_reason="step limit reached (...)")
     assert score_record(capped, steps, target, [0, 0, -0.14])["end_reason"] == END_CAP
     aborted = _summary(outcome="aborted", abort_reason="FAULT", abort_kind="arm_state")

@@ -5,6 +5,7 @@ the v2 run-record keys of an abort, and the interruptible console read."""
 import ast
 import json
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -332,3 +333,27 @@ def test_ros_evaluate_passes_node_parameters_as_given():
     assert _node_params([]) == {}
     with pytest.raises(SystemExit):
         _node_params(["stream_min_spacing"])
+
+
+def test_ros_evaluate_scores_a_budgeted_mode_by_probe_time():
+    from dvrk_radioguide.ros.ros_evaluate import _node_run_params, _results
+    from dvrk_radioguide.sim.evaluation import score
+
+    # The activity and the budget reach the node as its own parameters, over --node-param.
+    args = SimpleNamespace(node_param=["rate=10", "max_steps=5"], noise="poisson", activity_scale=4.0,
+                           time_budget_s=20.0)
+    assert _node_run_params(args, 200) == {"rate": "10", "noise": "poisson", "activity_scale": "4.0",
+                                           "max_steps": "200"}
+    assert _node_run_params(SimpleNamespace(**dict(vars(args), time_budget_s=None)), None)["max_steps"] == "5"
+    # Episodes' scores as StackEpisodes.run gives them: the row's anytime figures by probe time.
+    base = dict(hit_phase1=0, declared=False, declared_distance_mm=float("nan"), end_reason=0, steps=3000,
+                phase1_steps=0, phase2_steps=3000, min_distance_mm=1.0, wall_s=1.0)
+    scores = [dict(base, success=True, hit_phase2=250, hit_steps=250),
+              dict(base, success=True, hit_phase2=900, hit_steps=900),
+              dict(base, success=False, hit_phase2=0, hit_steps=0, min_distance_mm=9.0)]
+    res = _results(scores, np.zeros((3, 3)), time_budget_s=300.0)
+    row = score(res, "bayes", 30.0)
+    assert row["time_budget_s"] == 300.0 and row["success_rate"] == pytest.approx(2 / 3.0)
+    assert row["success_by_s"] == {"30": pytest.approx(1 / 3.0), "60": pytest.approx(1 / 3.0),
+                                   "120": pytest.approx(2 / 3.0), "300": pytest.approx(2 / 3.0)}
+    assert row["median_time_to_success_s"] == pytest.approx(57.5)

@@ -10,6 +10,12 @@ topic like
 ``evaluation.run_episodes`` scores a simulated episode, and printed with
 ``evaluation.format_table``. Unless ``--no-batched``, the batched evaluation of the same mode,
 targets and seed is run too and printed beside, with the per-episode agreement.
+
+Scored as ``evaluation.run_episodes`` cuts an episode (``evaluation.step_caps_for``): the paper's
+modes by their phase step caps, a mode judged by probe time (``bayes``, ``hybrid_bayes``) by its
+budget alone (the protocol's ``budget_steps``, or ``--time-budget-s``), with success by each
+probe time of the anytime table. ``--activity-scale`` is the simulated source's and the node's
+belief, as ``evaluate.py --activity-scale`` sets both.
 """
 import argparse
 import json
@@ -24,19 +30,30 @@ import rosgraph
 import rospy
 
 from ..sim import episodes
-from ..sim.evaluation import EpisodeResults, evaluate, format_table, score
+from ..sim.evaluation import (TIME_BUDGET_MODES, EpisodeResults, evaluate, format_anytime_table, format_table,
+                              score, step_caps_for)
 from . import lockstep
 from .stack_episodes import StackEpisodes
+
+#: Probe time of one control step: the node's default ~rate (10 Hz) and the batched simulator's.
+CONTROL_PERIOD_S = 0.1
 
 
 def _build_parser():
     p = argparse.ArgumentParser(prog="ros_evaluate.py", description=__doc__.splitlines()[0])
-    p.add_argument("--mode", default="scan", help="hybrid, scan or drl")
+    p.add_argument("--mode", default="scan", help="scan, drl, hybrid, bayes or hybrid_bayes")
     p.add_argument("--sigma-mm", type=float, default=50.0, help="target spread (mm), as evaluate.py")
     p.add_argument("--runs", type=int, default=24, help="episodes")
     p.add_argument("--first", type=int, default=0, help="first episode index (targets first .. first+runs-1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the targets (and of the batched run)")
     p.add_argument("--noise", default="paper", choices=("paper", "poisson"))
+    p.add_argument("--activity-scale", type=float, default=None,
+                   help="source activity relative to the paper's calibration source: the simulated probe's "
+                        "and the node's belief (default config/probe.yaml)")
+    p.add_argument("--time-budget-s", type=float, default=None,
+                   help="probe time per episode (s), as evaluate.py: the node's max_steps and the scoring's "
+                        "cap (default: the step caps of scan, drl, hybrid; budget_steps x 0.1 s for bayes, "
+                        "hybrid_bayes)")
     p.add_argument("--speed", type=float, default=2.0,
                    help="simulated seconds per wall second (--no-lockstep; with lockstep: at most that, 0: no cap)")
     p.add_argument("--no-lockstep", action="store_true",
@@ -61,7 +78,8 @@ def _node_params(items):
     return out
 
 
-def _results(scores, targets):
+def _results(scores, targets, time_budget_s=None, control_period_s=CONTROL_PERIOD_S):
+    """The episodes' score dicts (``StackEpisodes.run``) as ``run_episodes``' EpisodeResults."""
     def col(name, dtype):
         return np.array([s[name] for s in scores], dtype=dtype)
 
@@ -71,7 +89,24 @@ def _results(scores, targets):
         declared_distance_mm=col("declared_distance_mm", float), end_reason=col("end_reason", np.int64),
         steps=col("steps", np.int64), phase1_steps=col("phase1_steps", np.int64),
         phase2_steps=col("phase2_steps", np.int64), min_distance_mm=col("min_distance_mm", float),
-        cycles=int(col("steps", np.int64).sum()), wall_s=float(sum(s["wall_s"] for s in scores)))
+        cycles=int(col("steps", np.int64).sum()), wall_s=float(sum(s["wall_s"] for s in scores)),
+        hit_steps=col("hit_steps", np.int64), control_period_s=control_period_s, time_budget_s=time_budget_s)
+
+
+def _node_run_params(args, max_steps):
+    """The private parameters of every node run: ``--node-param`` first, then what the run's own
+    options set (the noise; the activity and the step budget when given), which win."""
+    params = dict(_node_params(args.node_param), noise=args.noise)
+    if args.activity_scale is not None:
+        params["activity_scale"] = "%r" % float(args.activity_scale)
+    if args.time_budget_s is not None:
+        params["max_steps"] = str(int(max_steps))
+    return params
+
+
+def _tail(results, first):
+    """``results`` without its first ``first`` episodes (the per-episode arrays only)."""
+    return results._replace(**{k: v[first:] for k, v in results._asdict().items() if isinstance(v, np.ndarray)})
 
 
 def main(argv=None, print_fn=print):
@@ -81,6 +116,7 @@ def main(argv=None, print_fn=print):
 
     os.makedirs(args.out, exist_ok=True)
     setup = episodes.EpisodeSetup.from_config()
+    max_p1, max_p2, max_steps, budget_s = step_caps_for(args.mode, setup, args.time_budget_s, CONTROL_PERIOD_S)
     targets = setup.draw_targets(args.sigma_mm, args.runs, args.seed, first=args.first)
     start_tip = setup.start_pose()[:3, 3]
     env = dict(os.environ, ROS_MASTER_URI="http://localhost:%d" % args.port)
@@ -93,7 +129,8 @@ def main(argv=None, print_fn=print):
     stack = subprocess.Popen(
         ["roslaunch", "-p", str(args.port), "dvrk_radioguide", "sim_stack.launch", "sim_time:=true",
          "speed:=%g" % args.speed, "noise:=%s" % args.noise, "seed:=%d" % args.seed,
-         "target:=%s" % " ".join("%.9f" % v for v in targets[0])] + lockstep_args,
+         "target:=%s" % " ".join("%.9f" % v for v in targets[0])] + lockstep_args
+        + ([] if args.activity_scale is None else ["activity_scale:=%r" % float(args.activity_scale)]),
         stdout=stack_log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
     scores = []
     t0 = time.time()
@@ -111,15 +148,16 @@ def main(argv=None, print_fn=print):
         rospy.init_node("ros_evaluate", disable_signals=True)
         lockstep.join(lockstep.OBSERVERS)  # sees each tick after the node, holds the clock between episodes
         runner = StackEpisodes(args.mode, os.path.join(args.out, "records"),
-                               node_params=dict(_node_params(args.node_param), noise=args.noise),
+                               node_params=_node_run_params(args, max_steps),
                                timeout_s=args.timeout_s, seed=None if args.no_lockstep else args.seed,
                                start_tip=start_tip, radius_mm=setup.radius_mm,
-                               max_phase1_steps=setup.max_phase1_steps, max_phase2_steps=setup.max_phase2_steps)
+                               max_phase1_steps=max_p1, max_phase2_steps=max_p2, max_steps=max_steps)
         for i, target in enumerate(targets):
             s = runner.run(target, index=args.first + i)
             scores.append(s)
             print_fn("[ros_evaluate] episode %d/%d: %s, %s, %d steps, closest %.1f mm, final %.1f mm, %.0f s wall"
-                     % (i + 1, len(targets), "success" if s["success"] else "miss", s["outcome"], s["steps"],
+                     % (i + 1, len(targets), "success at %.1f s" % (s["hit_steps"] * CONTROL_PERIOD_S)
+                        if s["success"] else "miss", s["outcome"], s["steps"],
                         s["min_distance_mm"], s["final_distance_mm"], s["wall_s"]))
     finally:
         stack.send_signal(signal.SIGINT)
@@ -128,27 +166,31 @@ def main(argv=None, print_fn=print):
         except subprocess.TimeoutExpired:
             stack.kill()
         stack_log.close()
-    res = _results(scores, targets)
+    res = _results(scores, targets, budget_s)
     row = score(res, args.mode, args.sigma_mm, setup.radius_mm)
     row["mode"] = "%s (ROS)" % args.mode
     rows = [row]
     agreement = None
     if not args.no_batched:
-        brow, bres = evaluate(args.mode, args.sigma_mm, args.first + args.runs, args.seed, args.noise, setup=setup)
+        brow, bres = evaluate(args.mode, args.sigma_mm, args.first + args.runs, args.seed, args.noise,
+                              activity_scale=args.activity_scale, setup=setup, time_budget_s=args.time_budget_s)
         if args.first:
-            bres_success = bres.success[args.first:]
-            brow = score(bres._replace(**{k: getattr(bres, k)[args.first:] for k in bres._fields
-                                          if k not in ("cycles", "wall_s")}), args.mode, args.sigma_mm)
-        else:
-            bres_success = bres.success
+            bres = _tail(bres, args.first)
+            brow = dict(brow, **score(bres, args.mode, args.sigma_mm, setup.radius_mm))
+        bres_success = bres.success
         brow["mode"] = "%s (batched)" % args.mode
         rows.append(brow)
         agreement = float(np.mean(bres_success == res.success))
-    table = format_table(rows)
+    table = format_table(rows) + "\n\n" + format_anytime_table(rows)
     print_fn(table)
     clock = "/clock at %g x real time" % args.speed if args.no_lockstep else "the lockstep clock"
-    lines = ["Targets: EpisodeSetup.draw_targets(%g mm, %d, seed %d, first %d); noise %s; %s."
-             % (args.sigma_mm, args.runs, args.seed, args.first, args.noise, clock),
+    lines = ["Targets: EpisodeSetup.draw_targets(%g mm, %d, seed %d, first %d); noise %s, activity_scale %s; %s."
+             % (args.sigma_mm, args.runs, args.seed, args.first, args.noise,
+                "as config/probe.yaml" if args.activity_scale is None else "%g" % args.activity_scale, clock),
+             "Scored %s." % ("by the paper's step caps (phase I %d, phase II %d)" % (max_p1, max_p2)
+                             if budget_s is None else "by a probe-time budget of %g s (%d steps)%s"
+                             % (budget_s, max_steps, "" if args.mode in TIME_BUDGET_MODES
+                                else ", with the phase caps %d / %d" % (max_p1, max_p2))),
              "Wall time %.0f s for %d ROS episodes." % (time.time() - t0, len(scores))]
     if agreement is not None:
         lines.append("Per-episode agreement of success (ROS vs batched, same targets): %.3f" % agreement)

@@ -35,9 +35,11 @@ NODE_NAME = "hybrid_localize"
 
 class StackEpisodes(object):
     def __init__(self, mode, record_dir, node_params=None, timeout_s=900.0, start_tip=None,
-                 radius_mm=5.0, max_phase1_steps=1000, max_phase2_steps=150, log_dir=None, seed=None):
+                 radius_mm=5.0, max_phase1_steps=1000, max_phase2_steps=150, log_dir=None, seed=None,
+                 max_steps=None):
         """``seed``: the probe's noise seed of episode ``index`` is ``seed + index`` (None: the
-        probe's own, whose noise then runs on from episode to episode)."""
+        probe's own, whose noise then runs on from episode to episode). ``max_phase1_steps``,
+        ``max_phase2_steps``, ``max_steps``: the scoring's caps (``run_record.score_record``)."""
         self.mode = mode
         self.seed = seed
         self.record_dir = os.path.abspath(record_dir)
@@ -45,6 +47,7 @@ class StackEpisodes(object):
         self.timeout_s = float(timeout_s)
         self.start_tip = start_tip
         self.radius_mm, self.max_p1, self.max_p2 = radius_mm, max_phase1_steps, max_phase2_steps
+        self.max_steps = max_steps
         self.log_dir = log_dir or self.record_dir
         self._lock = threading.Lock()
         self._truth = None
@@ -130,7 +133,8 @@ class StackEpisodes(object):
         summary = run_record.read_summary(folder)
         steps = run_record.read_steps(os.path.join(folder, "steps.csv"))
         start_tip = self.start_tip if self.start_tip is not None else truth * np.nan
-        score = run_record.score_record(summary, steps, truth, start_tip, self.radius_mm, self.max_p1, self.max_p2)
+        score = run_record.score_record(summary, steps, truth, start_tip, self.radius_mm, self.max_p1, self.max_p2,
+                                         self.max_steps)
         score.update({"outcome": summary["outcome"], "abort_reason": summary["abort_reason"], "exit_code": code,
                       "record": folder, "wall_s": summary["wall_duration_s"], "duration_s": summary["duration_s"],
                       "target": truth.tolist()})

@@ -312,13 +312,16 @@ def period_stats(times_s):
 END_DONE, END_FAULT, END_CAP = 0, 1, 2
 
 
-def score_record(summary, steps, target, start_tip, radius_mm=5.0, max_phase1_steps=1000, max_phase2_steps=150):
+def score_record(summary, steps, target, start_tip, radius_mm=5.0, max_phase1_steps=1000, max_phase2_steps=150,
+                 max_steps=None):
     """Score one run record against the true source as the batched evaluation scores an episode.
 
     ``steps``: ``read_steps`` arrays (the pose after each step); ``target`` and ``start_tip``
     (3,) m. Success: the tip within ``radius_mm`` after some step, counting at most
-    ``max_phase1_steps`` / ``max_phase2_steps`` steps per phase; Phase I/II steps to the first
-    such step; the declaration (outcome localized) judged at the last observed pose. Returns a dict.
+    ``max_phase1_steps`` / ``max_phase2_steps`` steps per phase and, unless None, ``max_steps``
+    in all (a mode judged by probe time: its budget); Phase I/II steps and all steps
+    (``hit_steps``, the probe time of the hit in control periods) to the first such step; the
+    declaration (outcome localized) judged at the last observed pose. Returns a dict.
     """
     target = np.asarray(target, dtype=float)
     phase = np.asarray(steps.get("phase", []), dtype=float)
@@ -331,6 +334,8 @@ def score_record(summary, steps, target, start_tip, radius_mm=5.0, max_phase1_st
     p1 = np.cumsum(phase == 0)
     p2 = np.cumsum(phase == 1)
     ok = (d <= radius_mm) & (p1 <= max_phase1_steps) & (p2 <= max_phase2_steps)
+    if max_steps is not None:
+        ok &= np.arange(1, n + 1) <= max_steps
     hit = bool(ok.any())
     first = int(np.argmax(ok)) if hit else None
     d_start = 1e3 * float(np.linalg.norm(np.asarray(start_tip, dtype=float) - target))
@@ -346,6 +351,7 @@ def score_record(summary, steps, target, start_tip, radius_mm=5.0, max_phase1_st
     final = summary.get("final_tip_position")
     return {
         "success": hit, "hit_phase1": int(p1[first]) if hit else 0, "hit_phase2": int(p2[first]) if hit else 0,
+        "hit_steps": first + 1 if hit else 0,
         "declared": declared, "declared_distance_mm": last_d if declared else float("nan"),
         "end_reason": end, "steps": int(summary["steps"]), "phase1_steps": int(summary["phase1_steps"]),
         "phase2_steps": int(summary["phase2_steps"]),

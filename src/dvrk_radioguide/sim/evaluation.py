@@ -121,6 +121,18 @@ def time_budget_for(mode, time_budget_s=None, setup=None, control_period_s=0.1):
     return setup.budget_steps * float(control_period_s)
 
 
+def step_caps_for(mode, setup, time_budget_s=None, control_period_s=0.1):
+    """How an episode of ``mode`` is cut and scored: (Phase I cap, Phase II cap, total steps or
+    None, budget s or None). A mode of ``TIME_BUDGET_MODES`` has no phase caps, only the budget;
+    the paper's modes keep their phase caps, and a given ``time_budget_s`` adds a total cap. Shared
+    with the ROS-stack evaluation, which must cut and score its runs the same way."""
+    budget_s = time_budget_for(mode, time_budget_s, setup, control_period_s)
+    max_steps = None if budget_s is None else int(round(budget_s / control_period_s))
+    if mode in TIME_BUDGET_MODES:
+        return max_steps, max_steps, max_steps, budget_s
+    return setup.max_phase1_steps, setup.max_phase2_steps, max_steps, budget_s
+
+
 def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, batch_size=None,
                  device="cpu", dtype=torch.float64, progress=None, factory=None, time_budget_s=None):
     """Play ``runs`` episodes of ``mode`` with targets of spread ``sigma_mm``; an EpisodeResults.
@@ -152,11 +164,8 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
     builder = ObservationBuilder(kin, kalman, dt=sim.control_period_s)
     controller = make_mode_controller(mode, batch, kin, noise_setting, device, factory)
 
-    radius, max_p1, max_p2 = setup.radius_mm, setup.max_phase1_steps, setup.max_phase2_steps
-    budget_s = time_budget_for(mode, time_budget_s, setup, sim.control_period_s)
-    max_steps = None if budget_s is None else int(round(budget_s / sim.control_period_s))
-    if mode in TIME_BUDGET_MODES:
-        max_p1 = max_p2 = max_steps
+    radius = setup.radius_mm
+    max_p1, max_p2, max_steps, budget_s = step_caps_for(mode, setup, time_budget_s, sim.control_period_s)
     out = {name: np.zeros(runs, dtype=bool) for name in ("success", "declared")}
     for name in ("hit_phase1", "hit_phase2", "hit_steps", "steps", "phase1_steps", "phase2_steps"):
         out[name] = np.zeros(runs, dtype=np.int64)
