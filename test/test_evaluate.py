@@ -15,8 +15,9 @@ from dvrk_radioguide.control import protocol
 from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.sim import episodes
 from dvrk_radioguide.control.controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
-from dvrk_radioguide.sim.evaluation import (END_CAP, END_DONE, END_FAULT, EvaluationError, run_episodes, score,
-                                        wilson_interval)
+from dvrk_radioguide.control.modes import controller_config
+from dvrk_radioguide.sim.evaluation import (END_CAP, END_DONE, END_FAULT, EvaluationError, build_parser,
+                                        controller_config_for, run_episodes, score, wilson_interval)
 from dvrk_radioguide.robot.kinematics import PsmKinematics
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
@@ -328,3 +329,24 @@ def test_bad_arguments_exit_2(tmp_path, capsys, args, message):
 def test_bad_arguments_exit_2_from_the_script(tmp_path):
     proc = run_cli("--runs", "-3", "--out", str(tmp_path / "x"))
     assert proc.returncode == 2 and "--runs" in proc.stderr
+
+
+def test_the_bayesian_prior_can_be_matched_to_the_cell_and_the_paper_modes_have_none():
+    """--prior-sigma-mm: 'spread' gives the Bayesian modes a prior whose sd is the cell's target
+    spread (every other setting of config/controller.yaml kept), 'config' the node's, a number that
+    number; the paper's modes take config/controller.yaml as it is, so they stay reproducible."""
+    base = controller_config(None)
+    assert controller_config_for("hybrid", 30.0) is None and controller_config_for("bayes", None) is None
+    cfg = controller_config_for("bayes", 30.0)
+    assert cfg["bayes_prior"]["sigma_mm"] == 30.0
+    assert {k: v for k, v in cfg["bayes_prior"].items() if k != "sigma_mm"} == \
+        {k: v for k, v in base["bayes_prior"].items() if k != "sigma_mm"}
+    assert cfg["bayes_posterior"] == base["bayes_posterior"]
+    assert controller_config(None)["bayes_prior"]["sigma_mm"] == base["bayes_prior"]["sigma_mm"]  # not mutated
+    parser = build_parser()
+    assert parser.parse_args([]).prior_sigma_mm == "spread"
+    assert parser.parse_args(["--prior-sigma-mm", "config"]).prior_sigma_mm is None
+    assert parser.parse_args(["--prior-sigma-mm", "40"]).prior_sigma_mm == 40.0
+    for bad in ("0", "wide"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["--prior-sigma-mm", bad])

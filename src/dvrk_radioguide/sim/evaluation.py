@@ -41,7 +41,7 @@ import torch
 from . import episodes as episodes_mod
 from ..control.protocol import NOISE_NAMES
 from ..control.controller import PHASE_POLICY, PHASE_SCAN
-from ..control.modes import MODES, make_controller
+from ..control.modes import MODES, controller_config, make_controller
 from ..probe.cps_filter import BatchedCpsKalman
 from ..control.observation import ObservationBuilder
 from .simulator import BatchedSimulator, SimulatorError, default_kinematics, resolve_device, resolve_dtype
@@ -97,13 +97,24 @@ def wilson_interval(successes, n, z=Z_95):
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def make_mode_controller(mode, n, kinematics, noise_setting, device, factory=None):
+def controller_config_for(mode, prior_sigma_mm=None):
+    """The controller config of an evaluation: config/controller.yaml (None), or for a mode of
+    ``TIME_BUDGET_MODES`` with its prior's position sd set to ``prior_sigma_mm`` (the cell's target
+    spread when the evaluation matches the prior to it); the paper's modes have no prior."""
+    if prior_sigma_mm is None or mode not in TIME_BUDGET_MODES:
+        return None
+    cfg = {name: dict(section) for name, section in controller_config(None).items()}
+    cfg["bayes_prior"]["sigma_mm"] = float(prior_sigma_mm)
+    return cfg
+
+
+def make_mode_controller(mode, n, kinematics, noise_setting, device, factory=None, config=None):
     """``make_controller(mode, ...)``, with an ``EvaluationError`` naming the mode if it fails."""
     if mode not in MODES:
         raise EvaluationError("unknown mode %r; the modes are %s" % (mode, ", ".join(sorted(MODES))))
     factory = make_controller if factory is None else factory
     try:
-        return factory(mode, n, kinematics, noise_setting.params, noise_setting.noise, config=None,
+        return factory(mode, n, kinematics, noise_setting.params, noise_setting.noise, config=config,
                        device=str(device))
     except Exception as exc:  # the modes module decides what it raises for a mode it lacks
         raise EvaluationError("mode %r: its controller cannot be made: %s: %s" % (mode, type(exc).__name__, exc))
@@ -134,9 +145,11 @@ def step_caps_for(mode, setup, time_budget_s=None, control_period_s=0.1):
 
 
 def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, batch_size=None,
-                 device="cpu", dtype=torch.float64, progress=None, factory=None, time_budget_s=None):
+                 device="cpu", dtype=torch.float64, progress=None, factory=None, time_budget_s=None,
+                 prior_sigma_mm=None):
     """Play ``runs`` episodes of ``mode`` with targets of spread ``sigma_mm``; an EpisodeResults.
 
+    ``prior_sigma_mm``: the Bayesian modes' prior sd of the position (None: config/controller.yaml's).
     ``progress(k)`` is called with the number of episodes that just ended. ``time_budget_s``:
     episodes also end after this much probe time (steps x control period), and a hit after it
     does not count; for the ``TIME_BUDGET_MODES`` it replaces the phase step caps (default there:
@@ -162,7 +175,8 @@ def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, b
     kalman = BatchedCpsKalman.from_config(batch, noise=noise_setting.noise,
                                           like=torch.zeros(batch, dtype=dtype, device=device))
     builder = ObservationBuilder(kin, kalman, dt=sim.control_period_s)
-    controller = make_mode_controller(mode, batch, kin, noise_setting, device, factory)
+    controller = make_mode_controller(mode, batch, kin, noise_setting, device, factory,
+                                      config=controller_config_for(mode, prior_sigma_mm))
 
     radius = setup.radius_mm
     max_p1, max_p2, max_steps, budget_s = step_caps_for(mode, setup, time_budget_s, sim.control_period_s)
@@ -340,14 +354,17 @@ def score(results, mode, sigma_mm, radius_mm=5.0):
 
 def evaluate(mode, sigma_mm, runs, seed=0, noise="paper", activity_scale=None, background_scale=None,
              dwell_s=None, setup=None, batch_size=None, device="cpu", dtype=None, progress=None, factory=None,
-             sigma_abs=None, sigma_rel=None, time_budget_s=None):
-    """One result row (dict) of the tables: ``run_episodes`` + ``score`` + the set-up stated."""
+             sigma_abs=None, sigma_rel=None, time_budget_s=None, prior_sigma_mm=None):
+    """One result row (dict) of the tables: ``run_episodes`` + ``score`` + the set-up stated.
+    ``prior_sigma_mm``: as ``run_episodes`` (``"spread"``: the cell's ``sigma_mm``)."""
+    if prior_sigma_mm == "spread":
+        prior_sigma_mm = sigma_mm
     setup = episodes_mod.EpisodeSetup.from_config() if setup is None else setup
     setting = setup.noise_setting(noise, activity_scale, background_scale, dwell_s, sigma_abs, sigma_rel)
     dtype = setup.evaluation["dtype"] if dtype is None else dtype
     batch = setup.evaluation["batch_size"] if batch_size is None else batch_size
     results = run_episodes(mode, sigma_mm, runs, seed, setting, setup, batch, device, dtype, progress, factory,
-                           time_budget_s=time_budget_s)
+                           time_budget_s=time_budget_s, prior_sigma_mm=prior_sigma_mm)
     row = score(results, mode, sigma_mm, setup.radius_mm)
     row.update({
         "noise": noise, "noise_description": setting.noise.describe(),
@@ -359,6 +376,9 @@ def evaluate(mode, sigma_mm, runs, seed=0, noise="paper", activity_scale=None, b
         "max_phase2_steps": setup.max_phase2_steps, "batch_size": min(int(batch), runs),
         "dtype": str(resolve_dtype(dtype)).replace("torch.", ""), "device": str(device),
     })
+    if mode in TIME_BUDGET_MODES:
+        row["prior_sigma_mm"] = float(controller_config(None)["bayes_prior"]["sigma_mm"]
+                                      if prior_sigma_mm is None else prior_sigma_mm)
     return row, results
 
 
@@ -416,7 +436,12 @@ def describe_setup(rows, setup):
     ] + ["Rows with a budget: the episode ends after that much probe time (0.1 s per reading); a mode in %s "
          "has no phase step caps, only the budget. Success by t s: the tip first within %g mm by then."
          % (", ".join(sorted(TIME_BUDGET_MODES)), r["radius_mm"])
-         for _ in [0] if any(row.get("time_budget_s") is not None for row in rows)])
+         for _ in [0] if any(row.get("time_budget_s") is not None for row in rows)]
+      + ["Prior of the Bayesian modes: the nominal target, position sd %s mm (%s)." % (
+          ", ".join(sorted({"%g" % row["prior_sigma_mm"] for row in rows if "prior_sigma_mm" in row})),
+          "the cell's spread" if all(row["prior_sigma_mm"] == row["sigma_mm"] for row in rows
+                                     if "prior_sigma_mm" in row) else "as given")
+         for _ in [0] if any("prior_sigma_mm" in row for row in rows)])
 
 
 def format_anytime_table(rows):
@@ -525,6 +550,13 @@ def _number(low, strict, what):
     return parse
 
 
+def _prior_sigma(text):
+    """--prior-sigma-mm: 'spread', 'config' (None: the config's) or a positive number."""
+    if text in ("spread", "config"):
+        return None if text == "config" else text
+    return _number(0.0, True, "--prior-sigma-mm")(text)
+
+
 def _seed(text):
     try:
         value = int(text)
@@ -568,6 +600,10 @@ def build_parser(setup=None):
                         help="probe time per episode (s); default: the paper's step rule for scan, drl and "
                              "hybrid, the protocol's success.budget_steps x 0.1 s for %s"
                              % ", ".join(TIME_BUDGET_MODES))
+    parser.add_argument("--prior-sigma-mm", type=_prior_sigma, default="spread",
+                        help="the Bayesian modes' prior sd of the source position (mm): 'spread' (default: each "
+                             "cell's target spread, the prior that knows what the targets' spread is), 'config' "
+                             "(config/controller.yaml's, the node's) or a number")
     parser.add_argument("--no-plot", action="store_true", help="no success-versus-time PNG")
     parser.add_argument("--threads", type=_positive_int, default=1,
                         help="torch CPU threads (1: on a shared 2-core machine 2 threads were 5x slower)")
@@ -620,7 +656,7 @@ def main(argv=None, print_fn=print):
                                     args.background_scale, args.dwell_s, setup, args.batch_size, device,
                                     args.dtype, progress=bar.update if bar is not None else None,
                                     sigma_abs=args.sigma_abs, sigma_rel=args.sigma_rel,
-                                    time_budget_s=args.time_budget_s)
+                                    time_budget_s=args.time_budget_s, prior_sigma_mm=args.prior_sigma_mm)
                 rows.append(row)
                 per_episode[(mode, sigma)] = res
     finally:
