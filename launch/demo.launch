@@ -2,7 +2,8 @@
      Ends when the node ends (required). The node's record folder (summary.json, run.bag,
      report.png) goes under record_dir.
      roslaunch dvrk_radioguide demo.launch target:="0.02 0.01 -0.225" mode:=scan noise:=paper auto_confirm:=true
-     Arguments: target (x y z, m, PSM1 base frame), mode (bayes|hybrid_bayes|hybrid|scan|drl;
+     Arguments: target (x y z, m, PSM1 base frame), activity_scale (the simulated source's
+     activity, x the paper's check source), mode (bayes|hybrid_bayes|hybrid|scan|drl;
      empty: the node's default, bayes), noise (poisson: a probe counting photons, the default;
      paper: the paper's near-noiseless setting, for its modes), auto_confirm (answer every prompt yes: only on the mock), rate (decisions, Hz),
      rviz (open config/radioguide.rviz), record_dir, noise, sim_time + speed (simulated time,
@@ -17,7 +18,12 @@
   <env name="ROS_IP" value="127.0.0.1"/>
   <env name="ROS_HOSTNAME" value="127.0.0.1"/>
   <arg name="arm" default="PSM1"/>
-  <arg name="target" default="0.02 0.01 -0.225"/>
+  <!-- The default source: the episodes' nominal target (45 mm from the start tip, 30 deg off its
+       axis), four times the paper's Co-57 check source: with Poisson counting the node's default
+       mode (bayes) localises it in 32 of 32 seeded evaluation runs within 120 s of probe time,
+       median 9 s (docs/results_poisson.md). activity_scale:=1 is the check source itself. -->
+  <arg name="target" default="0.0225 0.0 -0.1849"/>
+  <arg name="activity_scale" default="4"/>
   <arg name="mode" default=""/>
   <arg name="auto_confirm" default="false"/>
   <arg name="rate" default="10.0"/>
@@ -36,6 +42,7 @@
     <arg name="arm" value="$(arg arm)"/>
     <arg name="target" value="$(arg target)"/>
     <arg name="noise" value="$(arg noise)"/>
+    <arg name="activity_scale" value="$(arg activity_scale)"/>
     <arg name="sim_time" value="$(arg sim_time)"/>
     <arg name="speed" value="$(arg speed)"/>
     <arg name="lockstep" value="$(arg lockstep)"/>

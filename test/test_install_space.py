@@ -96,7 +96,7 @@ def test_install_space_runs_the_mock_probe_and_node(tmp_path):
 
     records = tmp_path / "runs"
     master = "http://127.0.0.1:%d" % _free_port()
-    demo = ("export ROS_IP=127.0.0.1 ROS_MASTER_URI=%s && rosrun dvrk_radioguide run_demo.py mode:=scan noise:=paper "
+    demo = ("export ROS_IP=127.0.0.1 ROS_MASTER_URI=%s && rosrun dvrk_radioguide run_demo.py mode:=scan noise:=paper activity_scale:=1 "
             "record_dir:=%s retract_mm:=0" % (master, records))
     code, text = _run(setup + demo, env, home, str(tmp_path / "demo.log"), 600)
     assert code == 0, "the run from the install space did not localise:\n" + text[-4000:]
