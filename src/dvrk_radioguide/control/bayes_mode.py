@@ -120,6 +120,8 @@ class BayesController(Controller):
     #: Judged by probe time: one step budget for the whole episode (the protocol's
     #: ``success.budget_steps``), no phase caps, rather than the paper's phase rule.
     budgeted = True
+    #: What the operator's console calls each phase: the search is no policy.
+    phase_names = {PHASE_SCAN: "phase I (scan)", PHASE_POLICY: "bayes search", PHASE_DONE: "done"}
 
     def __init__(self, n, kinematics, probe_params, noise, config, safety=None):
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:

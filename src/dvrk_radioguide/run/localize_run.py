@@ -610,9 +610,11 @@ class LocalizeRun:
             k, of = step.phase1, self.caps[0]
         else:
             k, of = step.phase2, self.caps[1]
+        # The mode may name its phases (the Bayesian search is no policy).
+        name = getattr(self.controller, "phase_names", PHASE_NAMES).get(phase, str(phase))
         if step.moved % s.params["print_every"] == 0:
-            self.say(format_step_line(PHASE_NAMES.get(phase, str(phase)), k, of, raw, filt, angle, distance))
-        self.set_status(state="running", phase=PHASE_NAMES.get(phase, str(phase)), step=k, of=of, total=step.moved)
+            self.say(format_step_line(name, k, of, raw, filt, angle, distance))
+        self.set_status(state="running", phase=name, step=k, of=of, total=step.moved)
         self._publish_observation(obs, source)
 
     def _posterior_radius(self):
