@@ -71,3 +71,26 @@ def record_is_complete(folder):
     rows = len(steps["step"])
     return png and summary["steps"] - 1 <= rows <= summary["steps"] and np.array_equal(steps["step"],
                                                                                         np.arange(1, rows + 1))
+
+
+def _copy(value):
+    return type(value)(*[v.clone() if torch.is_tensor(v) else v for v in value])
+
+
+def spy_decisions(controller):
+    """A list that gets every (observation, decision) the run's controller sees from now on,
+    copied as they were: a reset adds (observation, None)."""
+    seen = []
+    reset, act = controller.reset, controller.act
+
+    def spy_reset(obs, mask=None):
+        seen.append((_copy(obs), None))
+        return reset(obs, mask)
+
+    def spy_act(obs):
+        decision = act(obs)
+        seen.append((_copy(obs), _copy(decision)))
+        return decision
+
+    controller.reset, controller.act = spy_reset, spy_act
+    return seen

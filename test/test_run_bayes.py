@@ -24,7 +24,7 @@ from dvrk_radioguide.run.transport import Reading
 from dvrk_radioguide.sim import evaluation
 from dvrk_radioguide.sim.episodes import EpisodeSetup
 
-from run_support import TARGET, Run, keep_torch_threads, record_is_complete  # noqa: F401 - keep_torch_threads: autouse
+from run_support import Run, TARGET, keep_torch_threads, record_is_complete, spy_decisions  # noqa: F401 - keep_torch_threads: autouse
 
 SETUP = EpisodeSetup.from_config()
 RADIUS_M = 1e-3 * SETUP.radius_mm
@@ -78,29 +78,13 @@ def test_a_reading_s_counts_reach_the_observation_only_where_the_probe_gives_the
     assert reading_counts(Reading(1.0, 30.0, 3.0, 0.0)) == {}
 
 
-def _copy(value):
-    return type(value)(*[v.clone() if torch.is_tensor(v) else v for v in value])
-
-
 def test_the_run_decides_exactly_as_the_evaluation_s_bayes_controller(tmp_path):
     """The node's controller and the batched evaluation's, fed the same observations (counts and
     dwell included), make bit-identical decisions: the same object at batch 1."""
     r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, max_steps=80, fake={"noise": "poisson", "seed": 3})
     controller = r.run.controller
     assert isinstance(controller, EnvelopedController) and type(controller.inner) is MODES["bayes"]
-    seen = []
-    reset, act = controller.reset, controller.act
-
-    def spy_reset(obs, mask=None):
-        seen.append((_copy(obs), None))
-        return reset(obs, mask)
-
-    def spy_act(obs):
-        decision = act(obs)
-        seen.append((_copy(obs), _copy(decision)))
-        return decision
-
-    controller.reset, controller.act = spy_reset, spy_act
+    seen = spy_decisions(controller)
     assert r.go() in (EXIT_LOCALIZED, EXIT_NOT_LOCALIZED)
     assert len(seen) > 10 and all(o.counts is not None for o, _ in seen)
     kin = BatchedPsmKinematics.from_kinematics(PsmKinematics.from_config(), dtype=torch.float64, device="cpu")

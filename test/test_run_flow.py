@@ -31,7 +31,7 @@ from dvrk_radioguide.run.run_record import file_sha256
 from dvrk_radioguide.sim import evaluation
 from dvrk_radioguide.sim.episodes import EpisodeSetup
 
-from run_support import TARGET, Run, keep_torch_threads, record_is_complete  # noqa: F401 - keep_torch_threads: autouse
+from run_support import Run, TARGET, keep_torch_threads, record_is_complete, spy_decisions  # noqa: F401 - keep_torch_threads: autouse
 
 RADIUS_M = 1e-3 * EpisodeSetup.from_config().radius_mm
 
@@ -75,28 +75,12 @@ def test_a_hybrid_run_uses_the_shipped_policy_and_localises(tmp_path):
     assert "phase II (policy)" in {st.get("phase") for _, st in r.fake.statuses}
 
 
-def _copy(value):
-    return type(value)(*[v.clone() if torch.is_tensor(v) else v for v in value])
-
-
 @pytest.mark.parametrize("mode", ["scan", "hybrid"])
 def test_the_run_decides_exactly_as_the_evaluations_controller(tmp_path, mode):
     r = Run(tmp_path, mode=mode, retract_mm=0, max_steps=120)
     controller = r.run.controller
     assert isinstance(controller, EnvelopedController) and type(controller.inner) is MODES[mode]
-    seen = []
-    reset, act = controller.reset, controller.act
-
-    def spy_reset(obs, mask=None):
-        seen.append((_copy(obs), None))
-        return reset(obs, mask)
-
-    def spy_act(obs):
-        decision = act(obs)
-        seen.append((_copy(obs), _copy(decision)))
-        return decision
-
-    controller.reset, controller.act = spy_reset, spy_act
+    seen = spy_decisions(controller)
     assert r.go() in (EXIT_LOCALIZED, EXIT_NOT_LOCALIZED)
     assert len(seen) > 10 and seen[0][1] is None and all(d is not None for _, d in seen[1:])
     # The batched evaluation's controller (its own factory, fresh kinematics), fed the same observations.
