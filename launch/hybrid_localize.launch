@@ -15,7 +15,7 @@
   <arg name="register_target" default="false"/>
   <arg name="register_param" default="/gamma_probe_sim/target"/>
   <arg name="max_steps" default="0"/>
-  <arg name="noise" default=""/>  <!-- the controller's belief: paper|poisson|none; empty: config/probe.yaml's (poisson is the honest one for a real probe) -->
+  <arg name="noise" default=""/>  <!-- the controller's belief: paper|poisson|none; empty: poisson for the Bayesian modes (the default mode, bayes), the probe file's for the paper's -->
   <arg name="retract_mm" default="20.0"/>
   <arg name="terminal" default=""/>
   <arg name="dry_run" default="false"/>  <!-- compute and publish everything, never command the arm (it must be ENABLED and homed) -->

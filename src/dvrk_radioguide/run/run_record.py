@@ -26,7 +26,7 @@ _VEC = "vec3"
 #: (three floats), "dict"; None is allowed for the keys marked optional (required False).
 SUMMARY_FIELDS = collections.OrderedDict([
     ("schema_version", ("int", True, "version of this schema (%d)" % SCHEMA_VERSION)),
-    ("mode", ("str", True, "localisation mode: hybrid, scan or drl")),
+    ("mode", ("str", True, "localisation mode: bayes, hybrid_bayes, hybrid, scan or drl")),
     ("outcome", ("str", True, "localized (the controller's own stop rule declared the source found), "
                               "not_localized (step limit or controller done without declaring) or aborted")),
     ("abort_reason", ("str", False, "why the run was aborted or stopped early (None when localized)")),
