@@ -34,6 +34,10 @@ MODES = {
     "hybrid_bayes": HybridBayesController,
 }
 
+#: Modes judged by probe time (their class says ``budgeted``): one step budget for the whole
+#: run, no phase caps (``protocol.RunProtocol.step_caps``).
+BUDGETED_MODES = tuple(sorted(name for name, cls in MODES.items() if getattr(cls, "budgeted", False)))
+
 #: Sections of config/controller.yaml, name -> schema.
 SCHEMAS = {
     "scanner": SCANNER_SCHEMA,

@@ -90,6 +90,16 @@ class RunProtocol:
         self.max_phase2_steps = success["max_phase2_steps"]
         self.budget_steps = success["budget_steps"]
 
+    def step_caps(self, budgeted, budget_steps=None):
+        """(Phase I cap, Phase II cap, total cap or None) in control steps. A mode judged by probe
+        time (``budgeted``) has one budget, ``budget_steps`` (default the protocol's), that either
+        phase may use; the paper's modes keep their phase caps, and a given ``budget_steps`` adds
+        a total cap. The node, the batched and the ROS-stack evaluations cut their runs by it."""
+        if budgeted:
+            total = self.budget_steps if budget_steps is None else int(budget_steps)
+            return total, total, total
+        return self.max_phase1_steps, self.max_phase2_steps, None if budget_steps is None else int(budget_steps)
+
     @classmethod
     def from_config(cls, path=None, **kw):
         path = paths.config_file(CONFIG_NAME) if path is None else path

@@ -20,7 +20,7 @@ import torch
 from .. import config as cfg_mod
 from .. import paths
 from ..control import protocol
-from ..control.modes import MODES, controller_config, make_controller
+from ..control.modes import BUDGETED_MODES, MODES, controller_config, make_controller
 from ..control.observation import ObservationBuilder
 from ..control.safety import SafetyEnvelope, load_safety_config
 from ..probe.counting_noise import NoiseModel
@@ -52,7 +52,7 @@ COUNTING_NOISE = "poisson"
 
 def default_noise(mode, probe_config):
     """The controller's noise belief when ~noise is empty."""
-    if getattr(MODES[mode], "budgeted", False):
+    if mode in BUDGETED_MODES:
         return COUNTING_NOISE
     return NoiseModel.from_config(probe_config).kind
 
@@ -101,14 +101,8 @@ class RunSetup:
             raise StartupError("parameter ~start_joints: %s is outside the PSM's joint limits. Fix: 6 values within "
                                "%s .. %s" % (self.start_q.tolist(), psm_model.JOINT_LOWER.tolist(),
                                              psm_model.JOINT_UPPER.tolist()))
-        self.max_phase1 = run_protocol.max_phase1_steps
-        self.max_phase2 = run_protocol.max_phase2_steps
-        if getattr(MODES[self.mode], "budgeted", False):
-            # A mode judged by probe time (the Bayesian ones): one budget for the run, no phase caps.
-            self.max_phase1 = self.max_phase2 = run_protocol.budget_steps
-            self.max_steps = p["max_steps"] if p["max_steps"] > 0 else run_protocol.budget_steps
-        else:
-            self.max_steps = p["max_steps"] if p["max_steps"] > 0 else self.max_phase1 + self.max_phase2
+        self.max_phase1, self.max_phase2, total = run_protocol.step_caps(self.mode in BUDGETED_MODES)
+        self.max_steps = p["max_steps"] if p["max_steps"] > 0 else total or self.max_phase1 + self.max_phase2
 
         # The controller's belief about the probe: the evaluation's noise settings by name, on the
         # probe's own file (~probe_config: a calibrated probe) or config/probe.yaml.

@@ -41,7 +41,7 @@ import torch
 from . import episodes as episodes_mod
 from ..control.protocol import NOISE_NAMES
 from ..control.controller import PHASE_POLICY, PHASE_SCAN
-from ..control.modes import MODES, controller_config, make_controller
+from ..control.modes import BUDGETED_MODES, MODES, controller_config, make_controller
 from ..probe.cps_filter import BatchedCpsKalman
 from ..control.observation import ObservationBuilder
 from .simulator import BatchedSimulator, SimulatorError, default_kinematics, resolve_device, resolve_dtype
@@ -49,7 +49,7 @@ from .simulator import BatchedSimulator, SimulatorError, default_kinematics, res
 #: Modes judged by probe time alone (their class says ``budgeted``): no phase step caps, the
 #: episode ends at the time budget (default: the protocol's ``success.budget_steps``;
 #: ``--time-budget-s`` overrides it). The paper's modes keep the paper's step rule.
-TIME_BUDGET_MODES = tuple(sorted(name for name, cls in MODES.items() if getattr(cls, "budgeted", False)))
+TIME_BUDGET_MODES = BUDGETED_MODES
 
 #: Probe times (s) of the anytime tables: success by then.
 ANYTIME_S = (30.0, 60.0, 120.0, 300.0)
@@ -139,9 +139,7 @@ def step_caps_for(mode, setup, time_budget_s=None, control_period_s=0.1):
     with the ROS-stack evaluation, which must cut and score its runs the same way."""
     budget_s = time_budget_for(mode, time_budget_s, setup, control_period_s)
     max_steps = None if budget_s is None else int(round(budget_s / control_period_s))
-    if mode in TIME_BUDGET_MODES:
-        return max_steps, max_steps, max_steps, budget_s
-    return setup.max_phase1_steps, setup.max_phase2_steps, max_steps, budget_s
+    return setup.step_caps(mode in TIME_BUDGET_MODES, max_steps) + (budget_s,)
 
 
 def run_episodes(mode, sigma_mm, runs, seed=0, noise_setting=None, setup=None, batch_size=None,
