@@ -161,7 +161,8 @@ bayes_planner:
   # Candidate poses scored by information per second (control/bayes_planner.py).
   targets: 8
   standoffs_mm: [30.0, 15.0, 6.0]
-  max_travel_mm: 60.0
+  max_travel_mm: 60.0     # candidates on the line from the tip; those down the shaft are never cut short
+  retreat_mm: [20.0, 40.0] # and the tip drawn back along the shaft, the wrist straight
   mi_bins: 128
   horizon_s: 2.0
   tip_speed_mm_s: 120.0
@@ -191,5 +192,6 @@ bayes:
   stop_probability: 0.99
   stop_bayes_factor: 100.0    # ... and the readings raised those odds 100-fold over the prior's
   confirm_cycles: 3           # ... for 3 cycles in a row, the tip held at the goal
+  confirm_turn_deg: 30.0      # ... and again from a second view turned 30 deg about the estimate
   stop_max_surprise: 3.0      # ... each reading within 3 sd of what the posterior predicted
   hold_tol_mm: 1.0

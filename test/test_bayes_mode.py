@@ -110,6 +110,96 @@ def test_a_seeded_evaluation_finds_strong_sources():
     assert not np.any((res.end_reason == END_FAULT) | (res.end_reason == END_REFUSED))
 
 
+def _angle_deg(a, b):
+    return math.degrees(math.acos(max(-1.0, min(1.0, float((a * b).sum())))))
+
+
+def test_a_declaration_comes_from_two_views_of_the_estimate():
+    """Readings from one pose fix only the rate there, which a stronger source farther along the
+    axis gives too: the stop rule confirms from a second view, turned confirm_turn_deg about the
+    estimate. Paper-like noise and sources near the nominal target: every arm that declares has
+    looked from two directions that far apart, and declared within 5 mm of the source."""
+    from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
+    from dvrk_radioguide.control.observation import ObservationBuilder
+    from dvrk_radioguide.sim.simulator import BatchedSimulator
+    setting = SETUP.noise_setting("paper")
+    n = 4
+    targets = torch.as_tensor(SETUP.draw_targets(10.0, n, 0), dtype=torch.float64)
+    sim = BatchedSimulator(n, kinematics=KIN, probe_params=setting.params, noise=setting.noise, q_start=SETUP.start_q,
+                           seed=3)
+    builder = ObservationBuilder(KIN, BatchedCpsKalman.from_config(n, noise=setting.noise,
+                                                                   like=torch.zeros(n, dtype=torch.float64)))
+    ctl = make_controller("bayes", n, KIN, setting.params, setting.noise, config=config(bayes_prior={"sigma_mm": 10.0}))
+    turn = ctl.section["confirm_turn_deg"]
+    q, cps = sim.reset(targets=targets)
+    obs = builder.reset(q, cps)
+    ctl.reset(obs)
+    first_axis = [None] * n
+    declared = torch.zeros(n, dtype=torch.bool)
+    for _ in range(600):
+        view_before = ctl.view.clone()
+        axis_before = torch.as_tensor(obs.axis).clone()
+        dec = ctl.act(obs)
+        for i in range(n):
+            if int(view_before[i]) == 0 and int(ctl.view[i]) == 1:
+                first_axis[i] = axis_before[i]
+        newly = dec.localized & ~declared
+        for i in torch.nonzero(newly).flatten().tolist():
+            assert first_axis[i] is not None, "arm %d declared from one view" % i
+            assert _angle_deg(first_axis[i], axis_before[i]) >= 0.6 * turn
+            assert float(sim.last_info["distance_mm"][i]) <= 5.0
+        declared |= dec.localized
+        if bool(dec.done.all()):
+            break
+        q, cps, _ = sim.step(dec.q_setpoint)
+        obs = builder.build(q, cps)
+    assert int(declared.sum()) >= 3
+
+
+def test_a_step_with_a_joint_on_its_limit_still_closes_on_the_goal():
+    """The wrist on its limits, the goal where the free solution would need more wrist: a step
+    clamped after solving keeps the other joints' share of a move the wrist no longer makes and
+    can carry the tip away; the step within the limits closes on the goal (here from 31 mm)."""
+    setting = SETUP.noise_setting("paper")
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise)
+    q = ctl.upper.clone().reshape(1, 6)
+    q[0, :4] = torch.tensor([0.132, -0.147, 0.17, 0.693], dtype=torch.float64)
+    goal = torch.tensor([[0.0408, 0.0085, -0.1713]], dtype=torch.float64)
+    tip, axis = KIN.probe_tip_axis(q)
+    start = float((tip - goal).norm()) * 1e3
+    assert start > 25.0
+    goal_axis = (goal - tip) / (goal - tip).norm()
+    dist = [start]
+    for _ in range(30):
+        q = ctl._step_towards(q, tip, axis, goal, goal_axis)
+        assert bool(((q >= ctl.lower) & (q <= ctl.upper)).all())
+        tip, axis = KIN.probe_tip_axis(q)
+        dist.append(float((tip - goal).norm()) * 1e3)
+    assert max(b - a for a, b in zip(dist, dist[1:])) < 0.5, dist
+    assert dist[-1] < 0.5 * start, dist
+
+
+def test_the_planner_leaves_a_pose_below_every_hypothesis():
+    """Deep in, the posterior tight above the tip: no pose that looks up at it is one the wrist can
+    take. The planner then draws the tip back, or looks down the shaft, rather than staying."""
+    setting = SETUP.noise_setting("paper")
+    q = torch.tensor([[0.229, 0.218, 0.17, -0.002, -0.382, -0.119]], dtype=torch.float64)
+    tip, axis = KIN.probe_tip_axis(q)
+    cfg = config(bayes_prior={"point_base_m": [0.035, -0.040, -0.160], "point_sigma_mm": 3.0, "min_depth_mm": -1000.0})
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise, config=cfg)
+    ctl.reset(observation(q, float("nan")))
+    idx = torch.tensor([0])
+    goal_tip, goal_axis, score = ctl.planner.plan(idx, tip, axis, tip, axis)
+    assert float((goal_tip - tip).norm()) * 1e3 > 10.0
+    assert bool(ctl.planner.reach.ok(goal_tip, goal_axis)[0])
+    assert math.isfinite(float(score[0]))
+    # and the arm gets there: from deep below, the tip comes up towards the hypotheses
+    for _ in range(40):
+        q = ctl._step_towards(q, tip, axis, goal_tip, goal_axis)
+        tip, axis = KIN.probe_tip_axis(q)
+    assert float(tip[0, 2]) > -0.21
+
+
 def test_hybrid_bayes_scans_first_then_searches():
     setting = SETUP.noise_setting("paper")
     res = run_episodes("hybrid_bayes", 30.0, 4, seed=0, noise_setting=setting, setup=SETUP, batch_size=4,

@@ -9,15 +9,21 @@ Each control cycle, for every arm:
 2. the stop rule, from the posterior alone: the posterior mass within ``stop_radius_mm`` of the
    tip is at least ``stop_probability`` for ``confirm_cycles`` cycles in a row while the tip holds
    at the estimate, and that mass's odds are at least ``stop_bayes_factor`` times its odds under
-   the prior (so a tight prior alone never declares: the readings must have made it so);
+   the prior (so a tight prior alone never declares: the readings must have made it so); and then
+   again from a second view, the probe looking at the estimate from ``confirm_turn_deg`` further
+   round. Readings from one pose fix only the rate there, which a source farther along the axis
+   with more activity gives as well; a cloud that lost that hypothesis is confidently wrong,
+   and a second direction of view shows it (its readings then surprise the posterior);
 3. the goal pose: once the posterior's 95 % radius is at most ``approach_radius_mm``, the point
    ``approach_standoff_mm`` short of the posterior mean on the line from the tip, the axis on the
    mean (the source then sits just ahead of the detector face, where it is seen, rather than
-   behind it); otherwise the planner's most informative pose per second
-   (``bayes_planner.BayesPlanner``);
+   behind it), or on the shaft's line through the mean where the wrist cannot take the first;
+   otherwise the planner's most informative pose per second (``bayes_planner.BayesPlanner``);
 4. the setpoint: damped least squares on the probe Jacobian towards the goal, the tip moving at
    most ``step_mm`` and the axis turning at most ``turn_deg`` per cycle (both within the safety
-   envelope's per-cycle limits, which are applied afterwards anyway, as for every mode).
+   envelope's per-cycle limits, which are applied afterwards anyway, as for every mode), solved
+   within the joint limits (a joint the step would push through its limit is held on it and the
+   others solved again).
 
 ``hybrid_bayes`` runs the paper's Phase I first (``scanner.Scanner``, its rule: at least
 ``min_rounds`` rounds, more while the peak is on the grid's edge), every Phase I reading entering
@@ -87,6 +93,8 @@ BAYES_SCHEMA = {
     "stop_max_surprise": Field(float, 3.0, "... and each of those readings within this many sd of the posterior's "
                                "prediction of it", low=0.1, high=1000.0),
     "confirm_cycles": Field(int, 3, "... for this many cycles in a row, the tip at the goal", low=1, high=1000),
+    "confirm_turn_deg": Field(float, 30.0, "... and then as long again from a second view turned this far about "
+                              "the estimate (0: one view)", low=0.0, high=90.0),
     "hold_tol_mm": Field(float, 1.0, "the tip is at the goal within this (mm)", low=0.01, high=50.0),
 }
 
@@ -150,6 +158,8 @@ class BayesController(Controller):
         self.steps = torch.zeros(n, dtype=torch.long, device=dev)
         self.p2_steps = torch.zeros(n, dtype=torch.long, device=dev)
         self.confirm = torch.zeros(n, dtype=torch.long, device=dev)
+        self.view = torch.zeros(n, dtype=torch.long, device=dev)      # 0: first view, 1: the second
+        self.view_u = z(n, 3)                                         # the second view's direction
         self.plan_age = torch.zeros(n, dtype=torch.long, device=dev)
         self.dwelt = torch.zeros(n, dtype=torch.long, device=dev)
         self.goal_tip, self.goal_axis = z(n, 3), z(n, 3)
@@ -271,6 +281,7 @@ class BayesController(Controller):
         self.steps[idx] = 0
         self.p2_steps[idx] = 0
         self.confirm[idx] = 0
+        self.view[idx] = 0
         self.plan_age[idx] = 10 ** 6  # plan at the first cycle
         self.dwelt[idx] = 0
         self.last_near[idx] = 0.0
@@ -330,12 +341,28 @@ class BayesController(Controller):
         good = (near >= s["stop_probability"]) & evidence & held & agree & self.approaching[idx]
         self.confirm[idx] = torch.where(good, self.confirm[idx] + 1, torch.zeros_like(self.confirm[idx]))
         self.last_near[idx] = near
-        found = self.confirm[idx] >= s["confirm_cycles"]
+        confirmed = self.confirm[idx] >= s["confirm_cycles"]
+        found = confirmed & (self.view[idx] == 1)
+        first = confirmed & (self.view[idx] == 0)
+        if _any(first):
+            f = torch.nonzero(first).flatten()
+            second = self._second_view(idx[f], self.goal_axis[idx[f]])
+            if second is None:
+                found[f] = True
+            else:
+                # no second view the arm can take: the first one stands alone
+                u2, ok2 = second
+                found[f] = ~ok2
+                go = f[ok2]
+                self.view[idx[go]] = 1
+                self.view_u[idx[go]] = u2[ok2]
+                self.confirm[idx[go]] = 0
         self.localized[idx] = self.localized[idx] | found
         self.done[idx] = self.done[idx] | found
         # goal: approach the estimate once the posterior is tight, else the planner's choice
         r95 = post.radius(0.95, idx)
         close = r95 <= s["approach_radius_mm"]
+        self.view[idx] = torch.where(close, self.view[idx], torch.zeros_like(self.view[idx]))
         goal_tip, goal_axis = self.goal_tip[idx], self.goal_axis[idx]
         self.dwelt[idx] = torch.where(held, self.dwelt[idx] + 1, torch.zeros_like(self.dwelt[idx]))
         age = self.plan_age[idx] + 1
@@ -351,13 +378,45 @@ class BayesController(Controller):
             rel = mean - tip[c]
             dist = rel.norm(dim=-1, keepdim=True)
             u = torch.where(dist > 1e-3 * (s["approach_standoff_mm"] + 1.0), rel / dist.clamp_min(1e-12), axis[c])
-            goal_tip[c] = mean - 1e-3 * s["approach_standoff_mm"] * u
+            # the way in from the tip if the arm can take that pose, else down the shaft (from
+            # below, the wrist cannot turn the probe back up at an estimate above the tip)
+            u_rcm = mean / mean.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            stand = 1e-3 * s["approach_standoff_mm"]
+            u = torch.where(self.planner.reach.ok(mean - stand * u, u)[:, None], u, u_rcm)
+            u = torch.where((self.view[idx[c]] == 1)[:, None], self.view_u[idx[c]], u)
+            goal_tip[c] = mean - stand * u
             goal_axis[c] = u
         self.approaching[idx] = close
         # the goal inside the safety box (the envelope would hold an arm pushing against its wall)
         goal_tip = self._into_box(goal_tip, idx, 1.0)
         self.goal_tip[idx], self.goal_axis[idx] = goal_tip, goal_axis
         return self._step_towards(q, tip, axis, goal_tip, goal_axis)
+
+    def _second_view(self, idx, u):
+        """The second confirming view of arms idx whose first looked along u (k, 3): u turned by
+        ``confirm_turn_deg`` about the estimate, towards the shaft's line if the arm can take that
+        pose, else away from it. Returns (directions (k, 3), reachable (k,)), or None when the
+        rule has one view."""
+        turn = math.radians(self.section["confirm_turn_deg"])
+        if turn <= 0.0:
+            return None
+        mean, _ = self.posterior.mean_cov(idx)
+        shaft = mean / mean.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        perp = shaft - (shaft * u).sum(-1, keepdim=True) * u
+        # (looking down the shaft already: any direction across it)
+        helper = torch.zeros_like(u)
+        use_x = u[:, 0].abs() < 0.9
+        helper[:, 0] = use_x.to(u.dtype)
+        helper[:, 1] = (~use_x).to(u.dtype)
+        perp = torch.where(perp.norm(dim=-1, keepdim=True) > 0.05, perp, torch.cross(u, helper, dim=-1))
+        perp = perp / perp.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        stand = 1e-3 * self.section["approach_standoff_mm"]
+        reach = self.planner.reach.ok
+        towards = math.cos(turn) * u + math.sin(turn) * perp
+        away = math.cos(turn) * u - math.sin(turn) * perp
+        ok_t = reach(mean - stand * towards, towards) & self._in_box((mean - stand * towards)[:, None], idx)[:, 0]
+        ok_a = reach(mean - stand * away, away) & self._in_box((mean - stand * away)[:, None], idx)[:, 0]
+        return torch.where(ok_t[:, None], towards, away), ok_t | ok_a
 
     def _step_towards(self, q, tip, axis, goal_tip, goal_axis):
         """Joint setpoints (k, 6): damped least squares of the probe tip and axis towards the goal,
@@ -375,6 +434,7 @@ class BayesController(Controller):
         # without these the minimal-norm steps let it (and then the wrist) drift into their limits.
         damp, pull = self._ik_weights
         qk = q
+        eye = self._eye6
         for _ in range(s["ik_iterations"]):
             pose, jac = self.kin._probe_pose_jacobian(qk)
             tip_k, ax_k = pose[:, :3, 3], pose[:, :3, 2]
@@ -384,14 +444,36 @@ class BayesController(Controller):
             ang = torch.atan2(sin_a, (ax_k * axis_t).sum(-1, keepdim=True))
             e_r = cross / sin_a.clamp_min(1e-12) * ang
             # only turns across the axis change it: project the angular rows
-            proj = self._eye6[:3, :3] - ax_k[:, :, None] * ax_k[:, None, :]
+            proj = eye[:3, :3] - ax_k[:, :, None] * ax_k[:, None, :]
             j_ang = torch.matmul(proj, jac[:, 3:])
             jm = torch.cat([jac[:, :3], w * j_ang], 1)
             e = torch.cat([e_p, w * e_r], -1).unsqueeze(-1)
-            jtj = torch.matmul(jm.transpose(1, 2), jm) + damp
-            rhs = torch.matmul(jm.transpose(1, 2), e).squeeze(-1) - pull * (qk - self._q_mid)
-            dq = torch.linalg.solve(jtj, rhs.unsqueeze(-1)).squeeze(-1)
-            qk = torch.max(torch.min(qk + dq, self.upper), self.lower)
+            qk = self._limited_step(qk, jm, e, damp, pull)
+        return qk
+
+    def _limited_step(self, qk, jm, e, damp, pull):
+        """One damped least-squares step within the joint limits. A joint the step would push
+        through its limit is put on the limit and the others are solved again for what is left
+        of the error (a few passes): clamping the free solution instead would keep the other
+        joints' share of a move the clamped joint no longer makes, and with the wrist on its
+        limit such steps can carry the tip away from the goal for good."""
+        fixed = torch.zeros_like(qk, dtype=torch.bool)
+        fixed_dq = torch.zeros_like(qk)
+        for _ in range(3):
+            free = (~fixed).to(qk.dtype)
+            jf = jm * free[:, None, :]
+            rest = e - torch.matmul(jm, fixed_dq.unsqueeze(-1))
+            jtj = torch.matmul(jf.transpose(1, 2), jf) + damp + torch.diag_embed(1.0 - free)
+            rhs = torch.matmul(jf.transpose(1, 2), rest).squeeze(-1) - free * pull * (qk - self._q_mid)
+            dq = torch.linalg.solve(jtj, rhs.unsqueeze(-1)).squeeze(-1) * free + fixed_dq
+            qn = qk + dq
+            over = ~fixed & ((qn > self.upper) | (qn < self.lower))
+            if not bool(over.any()):
+                break
+            fixed = fixed | over
+            fixed_dq = torch.where(fixed, torch.max(torch.min(qn, self.upper), self.lower) - qk, fixed_dq)
+        return torch.max(torch.min(qk + dq, self.upper), self.lower)
+
         return qk
 
     # -- what the node reads -------------------------------------------------------------------

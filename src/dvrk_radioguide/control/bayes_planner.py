@@ -3,7 +3,9 @@
 For each arm the planner draws ``targets`` source hypotheses from the posterior and builds, for
 each, candidate probe poses that point at it: from where the tip is (look only), and at each of
 the ``standoffs_mm`` short of it on the line from the tip (the tip moving at most
-``max_travel_mm`` that way). The current pose and the last goal are candidates too.
+``max_travel_mm`` that way) and on the line from the remote centre of motion (down the shaft).
+The tip drawn back along the shaft (``retreat_mm``), the current pose and the last goal are
+candidates too.
 
 Score of a candidate c: the expected information of the readings of a horizon ``horizon_s``
 taken at c about the source (position and activity), divided by horizon + travel time. The
@@ -39,8 +41,10 @@ from ..config import Field
 BAYES_PLANNER_SCHEMA = {
     "targets": Field(int, 8, "posterior draws candidate poses are built around", low=1, high=256),
     "standoffs_mm": Field(list, [30.0, 15.0, 6.0], "candidate tips this far short of a draw (mm)", low=0.0),
-    "max_travel_mm": Field(float, 60.0, "a candidate tip is at most this far from the current tip (mm)",
-                           low=1.0, high=500.0),
+    "max_travel_mm": Field(float, 60.0, "a candidate tip on the line from the tip is at most this far from "
+                           "the current tip (mm)", low=1.0, high=500.0),
+    "retreat_mm": Field(list, [20.0, 40.0], "candidates with the tip drawn back this far along the shaft, the "
+                        "wrist straight (mm)", low=0.0),
     "mi_bins": Field(int, 128, "bins of the reading coordinate in the information bound", low=8, high=4096),
     "horizon_s": Field(float, 2.0, "readings of this long a dwell are scored at a candidate (s)", low=0.01,
                        high=100.0),
@@ -177,10 +181,13 @@ class BayesPlanner:
         """Candidate tips (k, C, 3) m and axes (k, C, 3), last two: stay and keep the last goal.
 
         Per target x: look at it from here; and for each standoff s, the points s short of it on
-        two lines, from the tip (straight at it) and from the remote centre of motion (looking
-        down the shaft, the wrist straight: reachable where the tip is not); a point farther
-        than ``max_travel_mm`` is replaced by the point that far on the way to it. Each
-        candidate's axis points at x from the candidate tip.
+        two lines: from the tip (straight at it; a point farther than ``max_travel_mm`` is
+        replaced by the point that far on the way to it) and from the remote centre of motion
+        (looking down the shaft, the wrist straight: reachable where the tip is not, so never cut
+        short: cut short, it would have to look back up at x from below). Each of these
+        candidates' axis points at x from the candidate tip. Besides, the tip drawn back along
+        the shaft by each of ``retreat_mm``, the wrist straight: the way out of a pose from which
+        every source hypothesis needs more wrist than the arm has (the source above the tip).
         """
         k, t = targets.shape[0], targets.shape[1]
         x = 1e-3 * targets[..., :3]                         # (k, T, 3) m
@@ -190,18 +197,20 @@ class BayesPlanner:
         tips = [tip[:, None].expand(k, t, 3)]
         cap = 1e-3 * self.cfg["max_travel_mm"]
         for s in self.cfg["standoffs_mm"]:
-            for u in (u_tip, u_rcm):
-                way = x - 1e-3 * s * u - tip[:, None]
-                length = way.norm(dim=-1, keepdim=True)
-                tips.append(tip[:, None] + way * (cap / length.clamp_min(1e-12)).clamp_max(1.0))
+            way = x - 1e-3 * s * u_tip - tip[:, None]
+            length = way.norm(dim=-1, keepdim=True)
+            tips.append(tip[:, None] + way * (cap / length.clamp_min(1e-12)).clamp_max(1.0))
+            tips.append(x - 1e-3 * s * u_rcm)
         c_tip = torch.cat(tips, 1)
         xx = x.repeat(1, len(tips), 1)
         look = xx - c_tip
         ln = look.norm(dim=-1, keepdim=True)
         fallback = u_rcm.repeat(1, len(tips), 1)
         c_axis = torch.where(ln > 1e-4, look / ln.clamp_min(1e-12), fallback)
-        c_tip = torch.cat([c_tip, tip[:, None], keep_tip[:, None]], 1)
-        c_axis = torch.cat([c_axis, axis[:, None], keep_axis[:, None]], 1)
+        shaft = tip / tip.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        back = [tip - 1e-3 * r * shaft for r in self.cfg["retreat_mm"]]
+        c_tip = torch.cat([c_tip] + [b[:, None] for b in back] + [tip[:, None], keep_tip[:, None]], 1)
+        c_axis = torch.cat([c_axis] + [shaft[:, None]] * len(back) + [axis[:, None], keep_axis[:, None]], 1)
         return c_tip, c_axis
 
     def plan(self, idx, tip, axis, keep_tip, keep_axis):
