@@ -344,7 +344,8 @@ def test_the_bayesian_prior_can_be_matched_to_the_cell_and_the_paper_modes_have_
     assert cfg["bayes_posterior"] == base["bayes_posterior"]
     assert controller_config(None)["bayes_prior"]["sigma_mm"] == base["bayes_prior"]["sigma_mm"]  # not mutated
     parser = build_parser()
-    assert parser.parse_args([]).prior_sigma_mm == "spread"
+    assert parser.parse_args([]).prior_sigma_mm is None     # the node's prior, config/controller.yaml's
+    assert parser.parse_args(["--prior-sigma-mm", "spread"]).prior_sigma_mm == "spread"
     assert parser.parse_args(["--prior-sigma-mm", "config"]).prior_sigma_mm is None
     assert parser.parse_args(["--prior-sigma-mm", "40"]).prior_sigma_mm == 40.0
     for bad in ("0", "wide"):

@@ -598,10 +598,11 @@ def build_parser(setup=None):
                         help="probe time per episode (s); default: the paper's step rule for scan, drl and "
                              "hybrid, the protocol's success.budget_steps x 0.1 s for %s"
                              % ", ".join(TIME_BUDGET_MODES))
-    parser.add_argument("--prior-sigma-mm", type=_prior_sigma, default="spread",
-                        help="the Bayesian modes' prior sd of the source position (mm): 'spread' (default: each "
-                             "cell's target spread, the prior that knows what the targets' spread is), 'config' "
-                             "(config/controller.yaml's, the node's) or a number")
+    parser.add_argument("--prior-sigma-mm", type=_prior_sigma, default=None,
+                        help="the Bayesian modes' prior sd of the source position (mm): 'config' (default: "
+                             "config/controller.yaml's, the node's, so the figures describe the node), 'spread' "
+                             "(each cell's target spread, the prior that knows what the targets' spread is) or a "
+                             "number")
     parser.add_argument("--no-plot", action="store_true", help="no success-versus-time PNG")
     parser.add_argument("--threads", type=_positive_int, default=1,
                         help="torch CPU threads (1: on a shared 2-core machine 2 threads were 5x slower)")
