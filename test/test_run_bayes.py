@@ -34,8 +34,8 @@ def test_a_bayes_run_with_poisson_counts_localises_end_to_end(tmp_path):
     """The nominal target (45 mm from the start tip, 30 deg off its axis) at the calibration
     activity, Poisson counting at 10 Hz: the mode must declare the source found from its posterior
     alone, with the tip truly within the success radius, inside its 300 s budget, and never in
-    the wrong place. (A rate is the evaluation's business, docs/results_poisson.md: at 30 mm
-    spread, of which this target is the centre, three runs in four succeed within 300 s; this
+    the wrong place. (A rate is the evaluation's business, docs/results_poisson.md: at the
+    nominal target itself 30 of 32 runs succeed within 300 s, at 30 mm spread about it 61 of 64; this
     seeded run, whose counts are fixed by its seed, checks the whole robot path does that.)"""
     r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, fake={"noise": "poisson", "seed": 3})
     assert step_caps(r.setup, r.run.controller) == (0, SETUP.budget_steps, SETUP.budget_steps)
