@@ -41,7 +41,7 @@ import torch
 from ..config import ConfigError, Field
 from ..robot import psm_model
 from .angle_module import AngleEstimate
-from .bayes_planner import BAYES_PLANNER_SCHEMA, BayesPlanner, _rotate_towards
+from .bayes_planner import BAYES_PLANNER_SCHEMA, BayesPlanner, _rotate_towards, across
 from .bayes_posterior import BAYES_POSTERIOR_SCHEMA, BayesPosterior
 from .controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
 from .observation import ProbeHistory
@@ -264,11 +264,7 @@ class BayesController(Controller):
         self.posterior.reset(mask, full(mean, 3), sig, full(tip, 3), full(axis, 3) + (~mask)[:, None].to(self.dtype),
                              depth)
         # the safety box's frame (as BatchedSafetyEnvelope.set_box): across, across, start axis
-        helper = torch.zeros_like(axis)
-        use_x = axis[:, 0].abs() < 0.9
-        helper[:, 0] = use_x.to(self.dtype)
-        helper[:, 1] = (~use_x).to(self.dtype)
-        u = torch.cross(axis, helper, dim=-1)
+        u = across(axis)
         u = u / u.norm(dim=-1, keepdim=True)
         v = torch.cross(axis, u, dim=-1)
         self.box_origin[idx] = tip
@@ -404,18 +400,13 @@ class BayesController(Controller):
         shaft = mean / mean.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         perp = shaft - (shaft * u).sum(-1, keepdim=True) * u
         # (looking down the shaft already: any direction across it)
-        helper = torch.zeros_like(u)
-        use_x = u[:, 0].abs() < 0.9
-        helper[:, 0] = use_x.to(u.dtype)
-        helper[:, 1] = (~use_x).to(u.dtype)
-        perp = torch.where(perp.norm(dim=-1, keepdim=True) > 0.05, perp, torch.cross(u, helper, dim=-1))
+        perp = torch.where(perp.norm(dim=-1, keepdim=True) > 0.05, perp, across(u))
         perp = perp / perp.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         stand = 1e-3 * self.section["approach_standoff_mm"]
         reach = self.planner.reach.ok
-        towards = math.cos(turn) * u + math.sin(turn) * perp
-        away = math.cos(turn) * u - math.sin(turn) * perp
-        ok_t = reach(mean - stand * towards, towards) & self._in_box((mean - stand * towards)[:, None], idx)[:, 0]
-        ok_a = reach(mean - stand * away, away) & self._in_box((mean - stand * away)[:, None], idx)[:, 0]
+        towards, away = (math.cos(turn) * u + sign * math.sin(turn) * perp for sign in (1.0, -1.0))
+        ok_t, ok_a = (reach(mean - stand * view, view) & self._in_box((mean - stand * view)[:, None], idx)[:, 0]
+                      for view in (towards, away))
         return torch.where(ok_t[:, None], towards, away), ok_t | ok_a
 
     def _step_towards(self, q, tip, axis, goal_tip, goal_axis):
@@ -434,7 +425,6 @@ class BayesController(Controller):
         # without these the minimal-norm steps let it (and then the wrist) drift into their limits.
         damp, pull = self._ik_weights
         qk = q
-        eye = self._eye6
         for _ in range(s["ik_iterations"]):
             pose, jac = self.kin._probe_pose_jacobian(qk)
             tip_k, ax_k = pose[:, :3, 3], pose[:, :3, 2]
@@ -444,7 +434,7 @@ class BayesController(Controller):
             ang = torch.atan2(sin_a, (ax_k * axis_t).sum(-1, keepdim=True))
             e_r = cross / sin_a.clamp_min(1e-12) * ang
             # only turns across the axis change it: project the angular rows
-            proj = eye[:3, :3] - ax_k[:, :, None] * ax_k[:, None, :]
+            proj = self._eye6[:3, :3] - ax_k[:, :, None] * ax_k[:, None, :]
             j_ang = torch.matmul(proj, jac[:, 3:])
             jm = torch.cat([jac[:, :3], w * j_ang], 1)
             e = torch.cat([e_p, w * e_r], -1).unsqueeze(-1)
@@ -473,8 +463,6 @@ class BayesController(Controller):
             fixed = fixed | over
             fixed_dq = torch.where(fixed, torch.max(torch.min(qn, self.upper), self.lower) - qk, fixed_dq)
         return torch.max(torch.min(qk + dq, self.upper), self.lower)
-
-        return qk
 
     # -- what the node reads -------------------------------------------------------------------
 

@@ -96,6 +96,14 @@ def bhattacharyya_mi(coord, weights, bins=128):
     return -torch.where(w > 0, w * torch.log(dens.clamp_min(tiny)), torch.zeros_like(w)).sum(-1)
 
 
+def across(v):
+    """A vector (..., 3) perpendicular to each of v (..., 3) (not normalised): v crossed with x,
+    or with y where v is within 26 deg of x."""
+    ex = torch.tensor([1.0, 0.0, 0.0], dtype=v.dtype, device=v.device)
+    ey = torch.tensor([0.0, 1.0, 0.0], dtype=v.dtype, device=v.device)
+    return torch.cross(v, torch.where(v[..., :1].abs() < 0.9, ex, ey), dim=-1)
+
+
 def _rotate_towards(axis, goal, max_angle):
     """Unit axes turned from ``axis`` towards ``goal`` (both (k, 3) unit) by at most max_angle (rad)."""
     cos = (axis * goal).sum(-1).clamp(-1.0, 1.0)
@@ -103,9 +111,7 @@ def _rotate_towards(axis, goal, max_angle):
     perp = goal - cos[:, None] * axis
     pn = perp.norm(dim=-1, keepdim=True)
     # opposite axes: turn about any perpendicular
-    helper = torch.where(axis[:, :1].abs() < 0.9, torch.tensor([1.0, 0.0, 0.0], dtype=axis.dtype),
-                         torch.tensor([0.0, 1.0, 0.0], dtype=axis.dtype))
-    alt = torch.cross(axis, helper, dim=-1)
+    alt = across(axis)
     perp = torch.where(pn > 1e-9, perp / pn.clamp_min(1e-300), alt / alt.norm(dim=-1, keepdim=True))
     step = torch.minimum(angle, torch.full_like(angle, max_angle))
     out = torch.cos(step)[:, None] * axis + torch.sin(step)[:, None] * perp
