@@ -193,5 +193,6 @@ bayes:
   stop_bayes_factor: 100.0    # ... and the readings raised those odds 100-fold over the prior's
   confirm_cycles: 3           # ... for 3 cycles in a row, the tip held at the goal
   confirm_turn_deg: 30.0      # ... and again from a second view turned 30 deg about the estimate
+  max_stare_cycles: 20        # held 2 s at one view without confirming: take the other view
   stop_max_surprise: 3.0      # ... each reading within 3 sd of what the posterior predicted
   hold_tol_mm: 1.0

@@ -134,19 +134,19 @@ def test_a_declaration_comes_from_two_views_of_the_estimate():
     q, cps = sim.reset(targets=targets)
     obs = builder.reset(q, cps)
     ctl.reset(obs)
-    first_axis = [None] * n
+    left_axes = [[] for _ in range(n)]   # the axis each time an arm left a view
     declared = torch.zeros(n, dtype=torch.bool)
     for _ in range(600):
         view_before = ctl.view.clone()
         axis_before = torch.as_tensor(obs.axis).clone()
         dec = ctl.act(obs)
         for i in range(n):
-            if int(view_before[i]) == 0 and int(ctl.view[i]) == 1:
-                first_axis[i] = axis_before[i]
+            if int(view_before[i]) != int(ctl.view[i]):
+                left_axes[i].append(axis_before[i])
         newly = dec.localized & ~declared
         for i in torch.nonzero(newly).flatten().tolist():
-            assert first_axis[i] is not None, "arm %d declared from one view" % i
-            assert _angle_deg(first_axis[i], axis_before[i]) >= 0.6 * turn
+            assert left_axes[i], "arm %d declared from one view" % i
+            assert max(_angle_deg(a, axis_before[i]) for a in left_axes[i]) >= 0.6 * turn
             assert float(sim.last_info["distance_mm"][i]) <= 5.0
         declared |= dec.localized
         if bool(dec.done.all()):
@@ -154,6 +154,51 @@ def test_a_declaration_comes_from_two_views_of_the_estimate():
         q, cps, _ = sim.step(dec.q_setpoint)
         obs = builder.build(q, cps)
     assert int(declared.sum()) >= 3
+
+
+def test_an_arm_that_cannot_confirm_from_one_view_takes_the_other():
+    """Staring from one pose narrows little but the rate there, so a posterior hovering at the
+    threshold could hold the arm at one view for good. With the posterior mass near the tip held
+    just below the stop probability, an arm at the estimate alternates between two views about
+    confirm_turn_deg apart, each held max_stare_cycles, back to the first view's direction, and
+    never declares."""
+    from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
+    from dvrk_radioguide.control.observation import ObservationBuilder
+    from dvrk_radioguide.sim.simulator import BatchedSimulator
+    setting = SETUP.noise_setting("paper")
+    n = 2
+    targets = torch.as_tensor(SETUP.draw_targets(10.0, n, 0), dtype=torch.float64)
+    sim = BatchedSimulator(n, kinematics=KIN, probe_params=setting.params, noise=setting.noise, q_start=SETUP.start_q,
+                           seed=3)
+    builder = ObservationBuilder(KIN, BatchedCpsKalman.from_config(n, noise=setting.noise,
+                                                                   like=torch.zeros(n, dtype=torch.float64)))
+    ctl = make_controller("bayes", n, KIN, setting.params, setting.noise,
+                          config=config(bayes_prior={"sigma_mm": 10.0}, bayes={"max_stare_cycles": 10}))
+    mass_within = ctl.posterior.mass_within
+    below = 0.98 * ctl.section["stop_probability"]
+    ctl.posterior.mass_within = lambda *a, **k: mass_within(*a, **k).clamp_max(below)
+    turn = ctl.section["confirm_turn_deg"]
+    q, cps = sim.reset(targets=targets)
+    obs = builder.reset(q, cps)
+    ctl.reset(obs)
+    switches = [[] for _ in range(n)]   # (cycle, view left, axis then)
+    for k in range(400):
+        view_before = ctl.view.clone()
+        axis_before = torch.as_tensor(obs.axis).clone()
+        dec = ctl.act(obs)
+        assert not bool(dec.localized.any())
+        for i in range(n):
+            if int(view_before[i]) != int(ctl.view[i]):
+                switches[i].append((k, int(view_before[i]), axis_before[i]))
+        q, cps, _ = sim.step(dec.q_setpoint)
+        obs = builder.build(q, cps)
+    for i in range(n):
+        # at the estimate early (sharp readings), then a switch at least every few stares
+        assert len(switches[i]) >= 6, "arm %d switched views %d times" % (i, len(switches[i]))
+        assert [v for _, v, _ in switches[i][:4]] == [0, 1, 0, 1]
+        first, second, again = (a for _, _, a in switches[i][:3])
+        assert _angle_deg(first, second) >= 0.6 * turn
+        assert _angle_deg(first, again) <= 0.3 * turn
 
 
 def test_a_step_with_a_joint_on_its_limit_still_closes_on_the_goal():

@@ -13,7 +13,10 @@ Each control cycle, for every arm:
    again from a second view, the probe looking at the estimate from ``confirm_turn_deg`` further
    round. Readings from one pose fix only the rate there, which a source farther along the axis
    with more activity gives as well; a cloud that lost that hypothesis is confidently wrong,
-   and a second direction of view shows it (its readings then surprise the posterior);
+   and a second direction of view shows it (its readings then surprise the posterior). An arm
+   held ``max_stare_cycles`` at one view without confirming takes the other view (and back):
+   staring from one pose narrows the rate there, not the depth along the axis, and a posterior
+   hovering at the threshold would otherwise hold the arm there for good;
 3. the goal pose: once the posterior's 95 % radius is at most ``approach_radius_mm``, the point
    ``approach_standoff_mm`` short of the posterior mean on the line from the tip, the axis on the
    mean (the source then sits just ahead of the detector face, where it is seen, rather than
@@ -95,6 +98,11 @@ BAYES_SCHEMA = {
     "confirm_cycles": Field(int, 3, "... for this many cycles in a row, the tip at the goal", low=1, high=1000),
     "confirm_turn_deg": Field(float, 30.0, "... and then as long again from a second view turned this far about "
                               "the estimate (0: one view)", low=0.0, high=90.0),
+    # Staring from one pose fixes the rate there and little else (not the depth along the axis),
+    # so a posterior that hovers at the threshold from one view can stay there: after this many
+    # cycles held at a view without confirming, the probe takes the other view.
+    "max_stare_cycles": Field(int, 20, "held this long at one view without confirming: take the other", low=1,
+                              high=100000),
     "hold_tol_mm": Field(float, 1.0, "the tip is at the goal within this (mm)", low=0.01, high=50.0),
 }
 
@@ -159,7 +167,10 @@ class BayesController(Controller):
         self.p2_steps = torch.zeros(n, dtype=torch.long, device=dev)
         self.confirm = torch.zeros(n, dtype=torch.long, device=dev)
         self.view = torch.zeros(n, dtype=torch.long, device=dev)      # 0: first view, 1: the second
-        self.view_u = z(n, 3)                                         # the second view's direction
+        self.view_u = z(n, 2, 3)                                      # each view's direction once fixed
+        self.view_fixed = torch.zeros(n, 2, dtype=torch.bool, device=dev)
+        self.view_ok = torch.zeros(n, 2, dtype=torch.bool, device=dev)  # confirmed from that view
+        self.stare = torch.zeros(n, dtype=torch.long, device=dev)     # cycles held at this view
         self.plan_age = torch.zeros(n, dtype=torch.long, device=dev)
         self.dwelt = torch.zeros(n, dtype=torch.long, device=dev)
         self.goal_tip, self.goal_axis = z(n, 3), z(n, 3)
@@ -277,7 +288,7 @@ class BayesController(Controller):
         self.steps[idx] = 0
         self.p2_steps[idx] = 0
         self.confirm[idx] = 0
-        self.view[idx] = 0
+        self._leave_views(idx)
         self.plan_age[idx] = 10 ** 6  # plan at the first cycle
         self.dwelt[idx] = 0
         self.last_near[idx] = 0.0
@@ -338,27 +349,21 @@ class BayesController(Controller):
         self.confirm[idx] = torch.where(good, self.confirm[idx] + 1, torch.zeros_like(self.confirm[idx]))
         self.last_near[idx] = near
         confirmed = self.confirm[idx] >= s["confirm_cycles"]
-        found = confirmed & (self.view[idx] == 1)
-        first = confirmed & (self.view[idx] == 0)
-        if _any(first):
-            f = torch.nonzero(first).flatten()
-            second = self._second_view(idx[f], self.goal_axis[idx[f]])
-            if second is None:
-                found[f] = True
-            else:
-                # no second view the arm can take: the first one stands alone
-                u2, ok2 = second
-                found[f] = ~ok2
-                go = f[ok2]
-                self.view[idx[go]] = 1
-                self.view_u[idx[go]] = u2[ok2]
-                self.confirm[idx[go]] = 0
+        self.stare[idx] = torch.where(held & self.approaching[idx], self.stare[idx] + 1,
+                                      torch.zeros_like(self.stare[idx]))
+        stared = ~confirmed & (self.stare[idx] >= s["max_stare_cycles"])
+        found = torch.zeros_like(confirmed)
+        if _any(confirmed | stared):
+            found = self._views(idx, confirmed, stared)
         self.localized[idx] = self.localized[idx] | found
         self.done[idx] = self.done[idx] | found
         # goal: approach the estimate once the posterior is tight, else the planner's choice
         r95 = post.radius(0.95, idx)
         close = r95 <= s["approach_radius_mm"]
-        self.view[idx] = torch.where(close, self.view[idx], torch.zeros_like(self.view[idx]))
+        if not _any(close):
+            self._leave_views(idx)
+        elif not bool(close.all()):
+            self._leave_views(idx[~close])
         goal_tip, goal_axis = self.goal_tip[idx], self.goal_axis[idx]
         self.dwelt[idx] = torch.where(held, self.dwelt[idx] + 1, torch.zeros_like(self.dwelt[idx]))
         age = self.plan_age[idx] + 1
@@ -379,7 +384,9 @@ class BayesController(Controller):
             u_rcm = mean / mean.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             stand = 1e-3 * s["approach_standoff_mm"]
             u = torch.where(self.planner.reach.ok(mean - stand * u, u)[:, None], u, u_rcm)
-            u = torch.where((self.view[idx[c]] == 1)[:, None], self.view_u[idx[c]], u)
+            ic = idx[c]
+            at = self.view[ic]
+            u = torch.where(self.view_fixed[ic, at][:, None], self.view_u[ic, at], u)
             goal_tip[c] = mean - stand * u
             goal_axis[c] = u
         self.approaching[idx] = close
@@ -387,6 +394,50 @@ class BayesController(Controller):
         goal_tip = self._into_box(goal_tip, idx, 1.0)
         self.goal_tip[idx], self.goal_axis[idx] = goal_tip, goal_axis
         return self._step_towards(q, tip, axis, goal_tip, goal_axis)
+
+    def _leave_views(self, idx):
+        """Arms idx are not at the estimate (any more): the next approach starts from view 0."""
+        self.view[idx] = 0
+        self.view_fixed[idx] = False
+        self.view_ok[idx] = False
+        self.stare[idx] = 0
+
+    def _views(self, idx, confirmed, stared):
+        """The views of the stop rule, for the arms idx that confirmed from their view or stared
+        at it too long. A confirmation counts for its view; both views confirmed, or one where the
+        arm cannot take a second: found. Otherwise the arm takes the other view (view 0's
+        direction is kept from when it was left). Returns found (k,) bool."""
+        at = self.view[idx]
+        rows = torch.arange(idx.shape[0], device=idx.device)
+        ok = self.view_ok[idx]
+        ok[rows, at] = ok[rows, at] | confirmed
+        self.view_ok[idx] = ok
+        found = ok.all(-1)
+        move = (confirmed | stared) & ~found
+        if not _any(move):
+            return found
+        m = torch.nonzero(move).flatten()
+        arms = idx[m]
+        from0 = at[m] == 0
+        # leaving view 0: its direction is the current goal axis
+        u0 = torch.where((from0 & ~self.view_fixed[arms, 0])[:, None], self.goal_axis[arms], self.view_u[arms, 0])
+        self.view_u[arms, 0] = u0
+        self.view_fixed[arms, 0] = True
+        second = self._second_view(arms, u0)
+        if second is None:
+            reach2 = torch.zeros_like(from0)
+        else:
+            u2, reach2 = second
+            self.view_u[arms[reach2], 1] = u2[reach2]
+            self.view_fixed[arms[reach2], 1] = True
+        # no second view the arm can take: a confirmed first view stands alone
+        found[m] = found[m] | (~reach2 & confirmed[m] & from0)
+        # (back to view 0 is always possible: the arm was there)
+        switch = torch.where(from0, reach2, torch.ones_like(reach2)) & ~found[m]
+        self.view[arms[switch]] = 1 - at[m][switch]
+        self.confirm[arms[switch]] = 0
+        self.stare[arms] = 0
+        return found
 
     def _second_view(self, idx, u):
         """The second confirming view of arms idx whose first looked along u (k, 3): u turned by
