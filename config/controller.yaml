@@ -127,6 +127,10 @@ bayes_prior:
   azimuth_deg: 90.0
   sigma_mm: 70.0
   min_depth_mm: 5.0
+  # Only sources the probe tip can be put on (the joint limits, the wrist straight or turned up to
+  # 85 deg): a source out of the arm's reach is one no search can touch, and prior mass there
+  # would draw the search to the edge of the workspace for good.
+  within_reach: true
   # A pre-operative estimate instead: [x, y, z] in the arm's base frame (m), with its sd (mm).
   point_base_m: []
   point_sigma_mm: 20.0
@@ -180,7 +184,8 @@ bayes:
   dwell_s: 0.0            # 0: the noise model's dwell where an observation has none
   min_dwell_cycles: 5     # stop and stare: hold a reached goal this long, then plan again
   max_plan_age: 15
-  step_mm: 12.0           # tip step per cycle (the envelope allows 15 mm and 12 mm of insertion)
+  step_mm: 12.0           # the tip's setpoint steps this far per cycle (from the last setpoint) ...
+  max_lead_mm: 14.0       # ... at most this far ahead of the tip (the envelope allows 15 mm and 12 mm of insertion)
   turn_deg: 40.0
   ik_iterations: 3
   ik_damping: 0.002
@@ -188,7 +193,7 @@ bayes:
   # Endgame and stop rule (from the posterior alone, no ground truth):
   approach_radius_mm: 5.0     # 95 % radius at most this: go to the estimate
   approach_standoff_mm: 2.0   # ... and stand this far short of it
-  stop_radius_mm: 4.0         # declare when P(source within 4 mm of the tip) >= 0.99
+  stop_radius_mm: 3.5         # declare when P(source within 3.5 mm of the tip) >= 0.99 (1.5 mm inside the 5 mm success radius)
   stop_probability: 0.99
   stop_bayes_factor: 100.0    # ... and the readings raised those odds 100-fold over the prior's
   confirm_cycles: 3           # ... for 3 cycles in a row, the tip held at the goal

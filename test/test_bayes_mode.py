@@ -224,6 +224,36 @@ def test_a_step_with_a_joint_on_its_limit_still_closes_on_the_goal():
     assert dist[-1] < 0.5 * start, dist
 
 
+def test_the_arm_moves_a_whole_step_per_cycle_though_it_trails_its_setpoints():
+    """The simulated arm, a servo, trails its setpoints by a couple of mm: stepping the setpoint
+    from the last one (not from where the arm is) moves the tip nearly step_mm per cycle on a
+    long move, the setpoint never more than max_lead_mm ahead of the tip, and the arm still stops
+    at the goal."""
+    from dvrk_radioguide.sim.simulator import BatchedSimulator
+    setting = SETUP.noise_setting("poisson")
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise).inner
+    sim = BatchedSimulator(1, kinematics=KIN, probe_params=setting.params, noise=setting.noise, q_start=SETUP.start_q,
+                           seed=1)
+    q0 = torch.as_tensor(SETUP.start_q, dtype=torch.float64).reshape(1, 6)
+    tip0, axis0 = KIN.probe_tip_axis(q0)
+    goal = tip0 + torch.tensor([[0.06, 0.03, -0.04]], dtype=torch.float64)
+    q, _ = sim.reset(targets=goal)
+    tip, axis = KIN.probe_tip_axis(q)
+    step, lead = ctl.section["step_mm"], ctl.section["max_lead_mm"]
+    last, moved = q.clone(), []
+    for _ in range(15):
+        last = ctl._step_towards(q, tip, axis, goal, axis0, last)
+        ahead = 1e3 * float((KIN.probe_tip_axis(last)[0] - tip).norm())
+        assert ahead <= lead + 1e-6
+        q, _, _ = sim.step(last)
+        new_tip, axis = KIN.probe_tip_axis(q)
+        moved.append(1e3 * float((new_tip - tip).norm()))
+        tip = new_tip
+    # stepped from the arm's own pose it moved 9.9 mm per cycle here
+    assert min(moved[1:5]) >= 0.93 * step, moved
+    assert 1e3 * float((tip - goal).norm()) < 0.5
+
+
 def test_the_planner_leaves_a_pose_below_every_hypothesis():
     """Deep in, the posterior tight above the tip: no pose that looks up at it is one the wrist can
     take. The planner then draws the tip back, or looks down the shaft, rather than staying."""

@@ -264,6 +264,48 @@ def test_the_depth_rule_truncates_the_prior():
     assert share <= float(post.prior_mass_within(pt, 10.0)[0]) * 1.3 + 0.01
 
 
+def test_a_support_test_truncates_the_prior_and_its_mass_bound_stays_an_upper_bound():
+    """Only points the owner's support accepts (here: x >= 0, half of the Gaussian) get prior
+    particles, MH proposals outside it are impossible, and the bound on the prior's mass in a ball
+    counts the smaller share the truncation keeps (about twice the untruncated bound)."""
+    post = posterior(particles=4000, seed=9)
+    start(post, [0.0, 0.0, -0.15], 30.0)
+    untruncated = float(post.prior_mass_within(torch.tensor([[0.005, 0.0, -0.15]], dtype=torch.float64), 8.0)[0])
+    post.support = lambda p, idx: p[..., 0] >= 0.0
+    start(post, [0.0, 0.0, -0.15], 30.0)
+    assert float(post.theta[0, :, 0].min()) >= 0.0
+    outside = post.theta.clone()
+    outside[0, :, 0] = -1.0
+    assert bool(torch.isinf(post.log_prior(outside, torch.tensor([0]))).all())
+    pt = torch.tensor([[0.005, 0.0, -0.15]], dtype=torch.float64)
+    bound = float(post.prior_mass_within(pt, 8.0)[0])
+    share = float(((post.theta[0, :, :3] - 1e3 * pt).norm(dim=-1) <= 8.0).double().mean())
+    assert 1.8 * untruncated <= bound <= 2.3 * untruncated
+    assert share <= bound
+
+
+def test_the_prior_holds_only_sources_within_the_arms_reach():
+    """The node's prior (70 mm about the nominal target) truncated to where the probe tip can be
+    put: almost every particle passes the episodes' IK reachability (about 87 % of the untruncated
+    prior in front of the face does), and no episode target falls outside it."""
+    from dvrk_radioguide.control.modes import make_controller
+    from dvrk_radioguide.control.controller import Observation
+    from dvrk_radioguide.sim import episodes
+    from dvrk_radioguide.sim.simulator import default_kinematics
+    setup = episodes.EpisodeSetup.from_config()
+    kin = default_kinematics(torch.float64, "cpu")
+    setting = setup.noise_setting("poisson")
+    ctl = make_controller("bayes", 1, kin, setting.params, setting.noise).inner
+    q = torch.as_tensor(setup.start_q, dtype=torch.float64).reshape(1, 6)
+    tip, axis = kin.probe_tip_axis(q)
+    z = torch.zeros(1, dtype=torch.float64)
+    ctl.reset(Observation(q, torch.zeros_like(q), tip, axis, z, z.clone(), torch.zeros(1, dtype=torch.long), None, None))
+    points = 1e-3 * ctl.posterior.theta[0, :, :3].numpy()
+    assert setup.reachable(points).mean() >= 0.97
+    targets = torch.as_tensor(setup.draw_targets(70.0, 300, 11), dtype=torch.float64)
+    assert bool(ctl._within_reach(1e3 * targets[None], torch.tensor([0])).all())
+
+
 def test_a_reading_changes_only_the_arms_in_its_mask():
     post = posterior(n=2, particles=64, seed=9)
     start(post, [0.0, 0.0, -0.18], 20.0)

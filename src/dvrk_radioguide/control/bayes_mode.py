@@ -44,7 +44,7 @@ import torch
 from ..config import ConfigError, Field
 from ..robot import psm_model
 from .angle_module import AngleEstimate
-from .bayes_planner import BAYES_PLANNER_SCHEMA, BayesPlanner, _rotate_towards, across
+from .bayes_planner import BAYES_PLANNER_SCHEMA, ArmReach, BayesPlanner, _rotate_towards, across
 from .bayes_posterior import BAYES_POSTERIOR_SCHEMA, BayesPosterior
 from .controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
 from .observation import ProbeHistory
@@ -63,6 +63,8 @@ BAYES_PRIOR_SCHEMA = {
                           low=-1000.0, high=1000.0),
     "point_base_m": Field(list, [], "a pre-operative estimate (x, y, z) in the PSM base frame (m); [] = none"),
     "point_sigma_mm": Field(float, 20.0, "its uncertainty, an isotropic sd (mm)", low=0.1, high=1000.0),
+    "within_reach": Field(bool, True, "the prior holds only sources the probe tip can be put on (joint limits, "
+                          "the wrist straight or turned at most 85 deg): no search touches one elsewhere"),
     "activity_min": Field(float, 0.1, "log-uniform activity prior, lower end (x the calibration source)",
                           low=1e-6, high=1e6),
     "activity_max": Field(float, 20.0, "... upper end", low=1e-6, high=1e6),
@@ -79,7 +81,9 @@ BAYES_SCHEMA = {
     "min_dwell_cycles": Field(int, 5, "hold a reached goal this many cycles before planning again", low=0,
                               high=1000),
     "max_plan_age": Field(int, 15, "plan again after this many cycles at the latest", low=1, high=10000),
-    "step_mm": Field(float, 12.0, "largest tip move per cycle (mm)", low=0.1, high=100.0),
+    "step_mm": Field(float, 12.0, "largest move of the tip's setpoint per cycle (mm)", low=0.1, high=100.0),
+    "max_lead_mm": Field(float, 14.0, "the tip's setpoint at most this far ahead of the tip (mm; the envelope's "
+                         "tip limit is 15 mm per cycle)", low=0.1, high=100.0),
     "turn_deg": Field(float, 40.0, "largest axis turn per cycle (deg)", low=0.1, high=180.0),
     "ik_iterations": Field(int, 3, "damped least-squares iterations per cycle", low=1, high=100),
     "ik_damping": Field(float, 0.002, "damping of the least-squares step", low=0.0, high=1.0),
@@ -88,7 +92,7 @@ BAYES_SCHEMA = {
     "approach_radius_mm": Field(float, 5.0, "95 % radius at most this: go to the estimate (mm)", low=0.0,
                                 high=100.0),
     "approach_standoff_mm": Field(float, 2.0, "stand this far short of the estimate (mm)", low=0.0, high=50.0),
-    "stop_radius_mm": Field(float, 4.0, "declare when the source is this close to the tip ... (mm)", low=0.1,
+    "stop_radius_mm": Field(float, 3.5, "declare when the source is this close to the tip ... (mm)", low=0.1,
                             high=100.0),
     "stop_probability": Field(float, 0.99, "... with this posterior probability", low=0.5, high=1.0),
     "stop_bayes_factor": Field(float, 100.0, "... and the readings raised its odds this many times over the "
@@ -158,6 +162,12 @@ class BayesController(Controller):
                                         dt, dev, seed=self.section["seed"])
         self._box_cfg = safety if isinstance(safety, dict) else load_safety_config(safety)
         self.planner = BayesPlanner(kinematics, self.posterior, noise, config["bayes_planner"], box=self._in_box)
+        if self.prior_cfg["within_reach"]:
+            # looser than the planner's check (no margins, the whole wrist): a source the arm can
+            # just touch stays in the prior
+            self._reach_all = ArmReach(kinematics, dict(config["bayes_planner"], max_wrist_deg=85.0,
+                                                        joint_margin_rad=0.0, insertion_margin_m=0.0))
+            self.posterior.support = self._within_reach
         zb = lambda: torch.zeros(n, dtype=torch.bool, device=dev)  # noqa: E731
         z = lambda *s: torch.zeros(*s, dtype=dt, device=dev)  # noqa: E731
         self.done, self.localized, self.has_estimate = zb(), zb(), zb()
@@ -208,6 +218,15 @@ class BayesController(Controller):
         side = c["box_side_m"] - m
         return (local[..., 0].abs() <= side) & (local[..., 1].abs() <= side) \
             & (local[..., 2] >= -c["box_above_m"] + m) & (local[..., 2] <= c["box_below_m"] - m)
+
+    def _within_reach(self, p_mm, idx):
+        """(k, P) bool: points p_mm (k, P, 3) the probe tip can be put on, looking down the shaft
+        or along the line from the arm's start tip (the two poses the episodes' rule tries)."""
+        p = 1e-3 * p_mm
+        down = p / p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        rel = p - self.box_origin[idx][:, None]
+        head_on = rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return self._reach_all.ok(p, down) | self._reach_all.ok(p, head_on)
 
     def _into_box(self, tip, idx, margin_mm):
         """Tips (k, 3) m moved into the safety box less ``margin_mm`` (the nearest point)."""
@@ -272,14 +291,15 @@ class BayesController(Controller):
         full = lambda v, k: torch.zeros(self.n, k, dtype=self.dtype, device=self.device).index_copy(0, idx, v)  # noqa
         sig = torch.full((self.n,), float(sigma), dtype=self.dtype, device=self.device)
         depth = torch.full((self.n,), self.prior_cfg["min_depth_mm"], dtype=self.dtype, device=self.device)
-        self.posterior.reset(mask, full(mean, 3), sig, full(tip, 3), full(axis, 3) + (~mask)[:, None].to(self.dtype),
-                             depth)
-        # the safety box's frame (as BatchedSafetyEnvelope.set_box): across, across, start axis
+        # the safety box's frame (as BatchedSafetyEnvelope.set_box): across, across, start axis;
+        # its origin, the start tip, is also where the prior's reach test looks from
         u = across(axis)
         u = u / u.norm(dim=-1, keepdim=True)
         v = torch.cross(axis, u, dim=-1)
         self.box_origin[idx] = tip
         self.box_frame[idx] = torch.stack([u, v, axis], dim=-1)
+        self.posterior.reset(mask, full(mean, 3), sig, full(tip, 3), full(axis, 3) + (~mask)[:, None].to(self.dtype),
+                             depth)
         self.done &= ~mask
         self.localized &= ~mask
         self.approaching &= ~mask
@@ -393,7 +413,7 @@ class BayesController(Controller):
         # the goal inside the safety box (the envelope would hold an arm pushing against its wall)
         goal_tip = self._into_box(goal_tip, idx, 1.0)
         self.goal_tip[idx], self.goal_axis[idx] = goal_tip, goal_axis
-        return self._step_towards(q, tip, axis, goal_tip, goal_axis)
+        return self._step_towards(q, tip, axis, goal_tip, goal_axis, self.setpoint[idx])
 
     def _leave_views(self, idx):
         """Arms idx are not at the estimate (any more): the next approach starts from view 0."""
@@ -460,14 +480,25 @@ class BayesController(Controller):
                       for view in (towards, away))
         return torch.where(ok_t[:, None], towards, away), ok_t | ok_a
 
-    def _step_towards(self, q, tip, axis, goal_tip, goal_axis):
+    def _step_towards(self, q, tip, axis, goal_tip, goal_axis, q_last=None):
         """Joint setpoints (k, 6): damped least squares of the probe tip and axis towards the goal,
-        the tip moving at most step_mm and the axis turning at most turn_deg."""
+        the tip's setpoint moving at most step_mm from the last one (``q_last``, else from the
+        tip) and at most max_lead_mm ahead of the tip, the axis turning at most turn_deg.
+
+        Why from the last setpoint: the arm trails its setpoints (it is a servo), so a step taken
+        from where the arm is each cycle gets it only part of the way (on the simulated arm 9.9 of
+        12 mm per cycle). Stepping the setpoint itself moves the arm step_mm per cycle with a
+        steady lag; the lead keeps the command within the envelope's tip limit however far the
+        arm falls behind."""
         s = self.section
-        err = goal_tip - tip
+        base = tip if q_last is None else self.kin.probe_tip_axis(q_last)[0]
+        err = goal_tip - base
         dist = err.norm(dim=-1, keepdim=True)
         step = 1e-3 * s["step_mm"]
-        tip_t = tip + err * (step / dist.clamp_min(1e-12)).clamp_max(1.0)
+        tip_t = base + err * (step / dist.clamp_min(1e-12)).clamp_max(1.0)
+        lead = tip_t - tip
+        ln = lead.norm(dim=-1, keepdim=True)
+        tip_t = tip + lead * (1e-3 * s["max_lead_mm"] / ln.clamp_min(1e-12)).clamp_max(1.0)
         axis_t = _rotate_towards(axis, goal_axis, math.radians(s["turn_deg"]))
         w = s["rotation_weight_m"]
         # (J^T J + D) dq = J^T e - C (q - q_mid): damped least squares whose damping D also holds

@@ -23,7 +23,9 @@ The filter (a sequential Monte Carlo sampler with adaptive tempering):
 
 - prior: an isotropic Gaussian in position (config ``bayes_prior``), truncated to sources at least
   ``min_depth_mm`` in front of the start detector face (the episodes' rule: behind it no reading
-  can see the source), times a log-uniform activity on [activity_min, activity_max];
+  can see the source) and, where the owner gives a ``support`` test, to the points it accepts
+  (the controller's: where the probe tip can be put), times a log-uniform activity on
+  [activity_min, activity_max];
 - a reading is appended to the arm's history and assimilated by raising its likelihood's
   exponent from 0 to 1 in steps chosen so the effective sample size (ESS) of the weights does not
   fall below ``ess_fraction`` P within a step (one step for the typical weak Poisson reading,
@@ -194,7 +196,8 @@ class BayesPosterior:
     ``cfg``: section ``bayes_posterior``. ``activity_range``: (min, max) of the log-uniform prior.
     """
 
-    def __init__(self, n, params, noise, cfg, activity_range, dtype=torch.float64, device="cpu", seed=0):
+    def __init__(self, n, params, noise, cfg, activity_range, dtype=torch.float64, device="cpu", seed=0,
+                 support=None):
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise PosteriorError("n must be an integer >= 1, got %r" % (n,))
         lo, hi = float(activity_range[0]), float(activity_range[1])
@@ -231,6 +234,9 @@ class BayesPosterior:
         self.plane_normal = z(n, 3)
         self.plane_normal[:, 2] = 1.0
         self.min_depth = z(n)
+        # support(p (k, P, 3) mm, idx (k,)) -> (k, P) bool: where the prior has mass, or None
+        self.support = support
+        self.kept = torch.ones(n, dtype=dtype, device=self.device)  # the truncations' share of the Gaussian
         self.readings = torch.zeros(n, dtype=torch.long, device=self.device)
         self.total_counts = z(n)
         self.started = torch.zeros(n, dtype=torch.bool, device=self.device)
@@ -268,7 +274,26 @@ class BayesPosterior:
         lp = -0.5 * ((p - mean) ** 2).sum(-1) / (sig * sig)
         depth = ((p - self.plane_point[idx][:, None]) * self.plane_normal[idx][:, None]).sum(-1)
         ok = (depth >= self.min_depth[idx][:, None]) & (u >= self.u_lo) & (u <= self.u_hi)
+        if self.support is not None:
+            ok = ok & self.support(p, idx)
         return torch.where(ok, lp, torch.full_like(lp, -math.inf))
+
+    def _kept_share(self, idx, draws=4096):
+        """A lower bound (k,) on the share of the prior's Gaussian its truncations keep: the
+        half-space's share exactly, times the support's share of the half-space by Monte Carlo
+        less three standard errors (so ``prior_mass_within`` stays an upper bound)."""
+        sl_mean, sig = self.prior_mean[idx], self.prior_sigma[idx]
+        depth_mean = ((sl_mean - self.plane_point[idx]) * self.plane_normal[idx]).sum(-1) - self.min_depth[idx]
+        half = 0.5 * torch.special.erfc(-depth_mean / (sig * math.sqrt(2.0)))
+        if self.support is None:
+            return half
+        p = sl_mean[:, None] + sig[:, None, None] * self._randn(idx.shape[0], draws, 3)
+        depth = ((p - self.plane_point[idx][:, None]) * self.plane_normal[idx][:, None]).sum(-1)
+        front = depth >= self.min_depth[idx][:, None]
+        inside = front & self.support(p, idx)
+        m = front.sum(-1).clamp_min(1).to(self.dtype)
+        f = inside.sum(-1).to(self.dtype) / m
+        return half * (f - 3.0 * torch.sqrt(f * (1.0 - f) / m)).clamp_min(1e-3)
 
     def _draw_prior(self, idx):
         """Fresh prior particles (k, P, 4) for arms idx, by rejection (the truncation)."""
@@ -317,6 +342,7 @@ class BayesPosterior:
         self.plane_normal[idx] = normal / normal.norm(dim=-1, keepdim=True)
         self.min_depth[idx] = as_t(min_depth_mm).reshape(-1).expand(self.n)[idx]
         self.theta[idx] = self._draw_prior(idx)
+        self.kept[idx] = self._kept_share(idx)
         self.lw[idx] = 0.0
         self.ll_done[idx] = 0.0
         self.ll_pend[idx] = 0.0
@@ -728,14 +754,12 @@ class BayesPosterior:
 
     def prior_mass_within(self, point_m, radius_mm, idx=None):
         """An upper bound (k,) on the prior's mass within ``radius_mm`` of ``point_m`` (k, 3): the
-        ball's volume times the untruncated Gaussian's largest density in it, over the truncation's
-        share of the Gaussian (estimated from the half-space's distance to the mean)."""
+        ball's volume times the untruncated Gaussian's largest density in it, over a lower bound
+        on the truncations' share of the Gaussian (``_kept_share``, at reset)."""
         sl = slice(None) if idx is None else idx
         pt = 1e3 * torch.as_tensor(point_m, dtype=self.dtype, device=self.device)
         mean, sig = self.prior_mean[sl], self.prior_sigma[sl]
         closest = ((pt - mean).norm(dim=-1) - radius_mm).clamp_min(0.0)
         dens = torch.exp(-0.5 * (closest / sig) ** 2) / ((2.0 * math.pi) ** 1.5 * sig ** 3)
         vol = 4.0 / 3.0 * math.pi * radius_mm ** 3
-        depth_mean = ((mean - self.plane_point[sl]) * self.plane_normal[sl]).sum(-1) - self.min_depth[sl]
-        kept = 0.5 * torch.special.erfc(-depth_mean / (sig * math.sqrt(2.0)))
-        return (vol * dens / kept.clamp_min(1e-12)).clamp_max(1.0)
+        return (vol * dens / self.kept[sl].clamp_min(1e-12)).clamp_max(1.0)
