@@ -127,10 +127,10 @@ bayes_prior:
   azimuth_deg: 90.0
   sigma_mm: 70.0
   min_depth_mm: 5.0
-  # Only sources the probe tip can be put on (the joint limits, the wrist straight or turned up to
-  # 85 deg): a source out of the arm's reach is one no search can touch, and prior mass there
-  # would draw the search to the edge of the workspace for good.
-  within_reach: true
+  # true: only sources the probe tip can be put on (the joint limits, the wrist straight or turned
+  # up to 85 deg; no search touches a source elsewhere). Off: with it the searcher found fewer
+  # sources, not more (docs/results_poisson.md).
+  within_reach: false
   # A pre-operative estimate instead: [x, y, z] in the arm's base frame (m), with its sd (mm).
   point_base_m: []
   point_sigma_mm: 20.0
@@ -185,7 +185,9 @@ bayes:
   min_dwell_cycles: 5     # stop and stare: hold a reached goal this long, then plan again
   max_plan_age: 15
   step_mm: 12.0           # the tip's setpoint steps this far per cycle (from the last setpoint) ...
-  max_lead_mm: 14.0       # ... at most this far ahead of the tip (the envelope allows 15 mm and 12 mm of insertion)
+  max_lead_mm: 12.0       # ... at most this far ahead of the tip (the envelope allows 15 mm and 12 mm of insertion).
+                          # The arm trails its setpoint by ~2 mm, so it moves ~10 mm per cycle; 14 moves it
+                          # 11.5 mm, but the faster passes found fewer sources (docs/results_poisson.md).
   turn_deg: 40.0
   ik_iterations: 3
   ik_damping: 0.002

@@ -225,13 +225,13 @@ def test_a_step_with_a_joint_on_its_limit_still_closes_on_the_goal():
 
 
 def test_the_arm_moves_a_whole_step_per_cycle_though_it_trails_its_setpoints():
-    """The simulated arm, a servo, trails its setpoints by a couple of mm: stepping the setpoint
-    from the last one (not from where the arm is) moves the tip nearly step_mm per cycle on a
-    long move, the setpoint never more than max_lead_mm ahead of the tip, and the arm still stops
-    at the goal."""
+    """The simulated arm, a servo, trails its setpoints by a couple of mm: with a lead of 14 mm,
+    stepping the setpoint from the last one (not from where the arm is) moves the tip nearly
+    step_mm per cycle on a long move, the setpoint never more than max_lead_mm ahead of the tip,
+    and the arm still stops at the goal. (The shipped lead is step_mm, the arm's own pace.)"""
     from dvrk_radioguide.sim.simulator import BatchedSimulator
     setting = SETUP.noise_setting("poisson")
-    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise).inner
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise, config=config(bayes={"max_lead_mm": 14.0})).inner
     sim = BatchedSimulator(1, kinematics=KIN, probe_params=setting.params, noise=setting.noise, q_start=SETUP.start_q,
                            seed=1)
     q0 = torch.as_tensor(SETUP.start_q, dtype=torch.float64).reshape(1, 6)

@@ -285,8 +285,8 @@ def test_a_support_test_truncates_the_prior_and_its_mass_bound_stays_an_upper_bo
 
 
 def test_the_prior_holds_only_sources_within_the_arms_reach():
-    """The node's prior (70 mm about the nominal target) truncated to where the probe tip can be
-    put: almost every particle passes the episodes' IK reachability (about 87 % of the untruncated
+    """The node's prior (70 mm about the nominal target) with ``within_reach``, truncated to where
+    the probe tip can be put: almost every particle passes the episodes' IK reachability (about 87 % of the untruncated
     prior in front of the face does), and no episode target falls outside it."""
     from dvrk_radioguide.control.modes import make_controller
     from dvrk_radioguide.control.controller import Observation
@@ -295,7 +295,10 @@ def test_the_prior_holds_only_sources_within_the_arms_reach():
     setup = episodes.EpisodeSetup.from_config()
     kin = default_kinematics(torch.float64, "cpu")
     setting = setup.noise_setting("poisson")
-    ctl = make_controller("bayes", 1, kin, setting.params, setting.noise).inner
+    from dvrk_radioguide.control.modes import controller_config
+    cfg = controller_config()
+    cfg["bayes_prior"] = dict(cfg["bayes_prior"], within_reach=True)
+    ctl = make_controller("bayes", 1, kin, setting.params, setting.noise, config=cfg).inner
     q = torch.as_tensor(setup.start_q, dtype=torch.float64).reshape(1, 6)
     tip, axis = kin.probe_tip_axis(q)
     z = torch.zeros(1, dtype=torch.float64)

@@ -63,7 +63,7 @@ BAYES_PRIOR_SCHEMA = {
                           low=-1000.0, high=1000.0),
     "point_base_m": Field(list, [], "a pre-operative estimate (x, y, z) in the PSM base frame (m); [] = none"),
     "point_sigma_mm": Field(float, 20.0, "its uncertainty, an isotropic sd (mm)", low=0.1, high=1000.0),
-    "within_reach": Field(bool, True, "the prior holds only sources the probe tip can be put on (joint limits, "
+    "within_reach": Field(bool, False, "the prior holds only sources the probe tip can be put on (joint limits, "
                           "the wrist straight or turned at most 85 deg): no search touches one elsewhere"),
     "activity_min": Field(float, 0.1, "log-uniform activity prior, lower end (x the calibration source)",
                           low=1e-6, high=1e6),
@@ -82,7 +82,7 @@ BAYES_SCHEMA = {
                               high=1000),
     "max_plan_age": Field(int, 15, "plan again after this many cycles at the latest", low=1, high=10000),
     "step_mm": Field(float, 12.0, "largest move of the tip's setpoint per cycle (mm)", low=0.1, high=100.0),
-    "max_lead_mm": Field(float, 14.0, "the tip's setpoint at most this far ahead of the tip (mm; the envelope's "
+    "max_lead_mm": Field(float, 12.0, "the tip's setpoint at most this far ahead of the tip (mm; the envelope's "
                          "tip limit is 15 mm per cycle)", low=0.1, high=100.0),
     "turn_deg": Field(float, 40.0, "largest axis turn per cycle (deg)", low=0.1, high=180.0),
     "ik_iterations": Field(int, 3, "damped least-squares iterations per cycle", low=1, high=100),
@@ -485,11 +485,12 @@ class BayesController(Controller):
         the tip's setpoint moving at most step_mm from the last one (``q_last``, else from the
         tip) and at most max_lead_mm ahead of the tip, the axis turning at most turn_deg.
 
-        Why from the last setpoint: the arm trails its setpoints (it is a servo), so a step taken
-        from where the arm is each cycle gets it only part of the way (on the simulated arm 9.9 of
-        12 mm per cycle). Stepping the setpoint itself moves the arm step_mm per cycle with a
-        steady lag; the lead keeps the command within the envelope's tip limit however far the
-        arm falls behind."""
+        The arm trails its setpoints (it is a servo): stepped from where the arm is, it moves only
+        part of step_mm per cycle (on the simulated arm 9.9 of 12 mm). Stepping the setpoint
+        itself with max_lead_mm above step_mm moves it faster (11.5 mm at a lead of 14), the lead
+        keeping the command within the envelope's tip limit however far the arm falls behind; the
+        shipped lead equals step_mm, the arm's own pace, because the faster passes found fewer
+        sources (docs/results_poisson.md)."""
         s = self.section
         base = tip if q_last is None else self.kin.probe_tip_axis(q_last)[0]
         err = goal_tip - base
