@@ -128,8 +128,8 @@ bayes_prior:
   sigma_mm: 70.0
   min_depth_mm: 5.0
   # true: only sources the probe tip can be put on (the joint limits, the wrist straight or turned
-  # up to 85 deg; no search touches a source elsewhere). Off: with it the searcher found fewer
-  # sources, not more (docs/results_poisson.md).
+  # up to 85 deg; no search touches a source elsewhere). Off: with it the searcher found no more
+  # sources (docs/results_poisson.md).
   within_reach: false
   # A pre-operative estimate instead: [x, y, z] in the arm's base frame (m), with its sd (mm).
   point_base_m: []
@@ -187,7 +187,7 @@ bayes:
   step_mm: 12.0           # the tip's setpoint steps this far per cycle (from the last setpoint) ...
   max_lead_mm: 12.0       # ... at most this far ahead of the tip (the envelope allows 15 mm and 12 mm of insertion).
                           # The arm trails its setpoint by ~2 mm, so it moves ~10 mm per cycle; 14 moves it
-                          # 11.5 mm, but the faster passes found fewer sources (docs/results_poisson.md).
+                          # 11.5 mm, but the faster passes found no more sources (docs/results_poisson.md).
   turn_deg: 40.0
   ik_iterations: 3
   ik_damping: 0.002

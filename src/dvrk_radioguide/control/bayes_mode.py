@@ -489,7 +489,7 @@ class BayesController(Controller):
         part of step_mm per cycle (on the simulated arm 9.9 of 12 mm). Stepping the setpoint
         itself with max_lead_mm above step_mm moves it faster (11.5 mm at a lead of 14), the lead
         keeping the command within the envelope's tip limit however far the arm falls behind; the
-        shipped lead equals step_mm, the arm's own pace, because the faster passes found fewer
+        shipped lead equals step_mm, the arm's own pace, because the faster passes found no more
         sources (docs/results_poisson.md)."""
         s = self.section
         base = tip if q_last is None else self.kin.probe_tip_axis(q_last)[0]
