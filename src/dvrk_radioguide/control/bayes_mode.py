@@ -380,10 +380,7 @@ class BayesController(Controller):
         # goal: approach the estimate once the posterior is tight, else the planner's choice
         r95 = post.radius(0.95, idx)
         close = r95 <= s["approach_radius_mm"]
-        if not _any(close):
-            self._leave_views(idx)
-        elif not bool(close.all()):
-            self._leave_views(idx[~close])
+        self._leave_views(idx[~close])
         goal_tip, goal_axis = self.goal_tip[idx], self.goal_axis[idx]
         self.dwelt[idx] = torch.where(held, self.dwelt[idx] + 1, torch.zeros_like(self.dwelt[idx]))
         age = self.plan_age[idx] + 1
