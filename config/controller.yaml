@@ -143,7 +143,11 @@ bayes_prior:
 bayes_posterior:
   # The particle filter (control/bayes_posterior.py): particles over position and log
   # activity, exact likelihood of every reading, tempering, resampling and MH moves.
-  particles: 512
+  particles: 1024         # the 70 mm prior's effective volume is ~5e6 mm^3: 512 particles left a
+                          # look's detection cone (~4,000 mm^3 at 30 mm) empty more often than not,
+                          # so the planner could not tell looks apart and a glimpse's counts moved
+                          # nothing; 1024 found 90 of 128 sources at 70 mm against 74 (2048: no
+                          # better; docs/results_poisson.md). The MH budget below, not this, sets the time.
   ess_fraction: 0.5       # resample when the effective sample size falls below half
   mh_steps: 2             # MH moves owed per particle after a resampling
   background_moves: 32    # ... and per arm and cycle besides, so the cloud keeps exploring
@@ -194,7 +198,11 @@ bayes:
   rotation_weight_m: 0.03
   # Endgame and stop rule (from the posterior alone, no ground truth):
   approach_radius_mm: 5.0     # 95 % radius at most this: go to the estimate
-  approach_standoff_mm: 2.0   # ... and stand this far short of it
+  approach_standoff_mm: 1.0   # ... and stand this far short of it: near the face the rate falls
+                              # about exponentially with depth (ln g slope -0.20 to -0.26 /mm over
+                              # 0-8 mm), so a farther, brighter source reads the same from every pose
+                              # along the axis and the cloud's depth tail stays; at 2 mm short the
+                              # stop rule had only 1.5 mm of it to spare (docs/results_poisson.md)
   stop_radius_mm: 3.5         # declare when P(source within 3.5 mm of the tip) >= 0.99 (1.5 mm inside the 5 mm success radius)
   stop_probability: 0.99
   stop_bayes_factor: 100.0    # ... and the readings raised those odds 100-fold over the prior's

@@ -59,6 +59,28 @@ def test_unit_rate_is_the_probe_model_without_background():
     assert float(unit(torch.tensor([[0.0, 0.0, 5.0]], dtype=torch.float64), t0, down)) == 0.0
 
 
+def test_near_the_face_a_farther_brighter_source_reads_alike_from_every_pose_on_the_axis():
+    """Why the endgame stands only 1 mm short of the estimate (config/controller.yaml): within
+    about 5 mm of the face the rate falls almost exponentially with depth, so a source 1.5 mm
+    farther along the axis with its activity raised to match at one standoff reads within 5 % of
+    the same at every standoff from 0.5 to 5 mm. Readings along the axis cannot fix the depth; the
+    second view only partly does, and the cloud keeps a tail on the far side of its mean."""
+    unit = UnitRate(PARAMS)
+    down = torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64)
+    src = torch.tensor([[0.0, 0.0, -10.0]], dtype=torch.float64)
+    far = src + 1.5 * down
+    tips = [src - (s * down) for s in np.linspace(0.5, 5.0, 10)]
+    near_rate = torch.cat([unit(src, t, down) for t in tips])
+    far_rate = torch.cat([unit(far, t, down) for t in tips])
+    ratio = far_rate / near_rate
+    ratio = ratio / ratio[3]  # matched at 2 mm
+    assert float((ratio - 1.0).abs().max()) < 0.05
+    # (far from the face it is the inverse square that sets the rate, and the depth shows: there
+    # the same pair's ratio differs by a sixth between 10 and 40 mm)
+    ratio_far = [float(unit(far, src - d * down, down) / unit(src, src - d * down, down)) for d in (10.0, 40.0)]
+    assert ratio_far[1] / ratio_far[0] > 1.15
+
+
 @pytest.mark.parametrize("k, mu", [(0, 0.03), (0, 0.0), (1, 0.03), (7, 2.5), (400, 380.0), (10 ** 6, 1.0e6 + 900.0)])
 def test_poisson_log_likelihood_is_the_pmf(k, mu):
     got = POISSON.log_likelihood(mu / POISSON.dwell_s, k / POISSON.dwell_s)

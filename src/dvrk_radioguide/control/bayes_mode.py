@@ -91,7 +91,7 @@ BAYES_SCHEMA = {
                                high=1.0),
     "approach_radius_mm": Field(float, 5.0, "95 % radius at most this: go to the estimate (mm)", low=0.0,
                                 high=100.0),
-    "approach_standoff_mm": Field(float, 2.0, "stand this far short of the estimate (mm)", low=0.0, high=50.0),
+    "approach_standoff_mm": Field(float, 1.0, "stand this far short of the estimate (mm)", low=0.0, high=50.0),
     "stop_radius_mm": Field(float, 3.5, "declare when the source is this close to the tip ... (mm)", low=0.1,
                             high=100.0),
     "stop_probability": Field(float, 0.99, "... with this posterior probability", low=0.5, high=1.0),
