@@ -143,11 +143,9 @@ bayes_prior:
 bayes_posterior:
   # The particle filter (control/bayes_posterior.py): particles over position and log
   # activity, exact likelihood of every reading, tempering, resampling and MH moves.
-  particles: 1024         # the 70 mm prior's effective volume is ~5e6 mm^3: 512 particles left a
-                          # look's detection cone (~4,000 mm^3 at 30 mm) empty more often than not,
-                          # so the planner could not tell looks apart and a glimpse's counts moved
-                          # nothing; 1024 found 90 of 128 sources at 70 mm against 74 (2048: no
-                          # better; docs/results_poisson.md). The MH budget below, not this, sets the time.
+  particles: 512          # 1024 found more sources at 70 mm (83 and 90 of 128 against 74) but fewer
+                          # at 30 mm, at activity 4 by 120 s and at activity 0.5: the MH budget per
+                          # cycle is fixed, so each particle gets half the moves (docs/results_poisson.md)
   ess_fraction: 0.5       # resample when the effective sample size falls below half
   mh_steps: 2             # MH moves owed per particle after a resampling
   background_moves: 32    # ... and per arm and cycle besides, so the cloud keeps exploring

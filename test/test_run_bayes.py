@@ -36,12 +36,12 @@ def test_a_bayes_run_with_poisson_counts_localises_end_to_end(tmp_path):
     alone, with the tip truly within the success radius, inside its 300 s budget, and never in
     the wrong place. (A rate is the evaluation's business: docs/results_poisson.md has it at the
     nominal target and at 30 mm spread about it; this seeded run, whose counts are fixed by its
-    seed, checks the whole robot path does what those runs do. Seeds 3-6 here all declare, after
-    115, 36, 51 and 86 s of probe time; with 512 particles and the endgame 2 mm short of the
-    estimate, 3 passed the source 3.7 mm away looking past it and never saw it, and 4 found it at
-    10 s and never declared, P(source within 3.5 mm) staying at 0.96-0.98 from both views:
-    docs/results_poisson.md.)"""
-    r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, fake={"noise": "poisson", "seed": 5})
+    seed, checks the whole robot path does what those runs do. Of the seeds 3-9 here, 3 passes the
+    source 3.7 mm away looking past it and never sees it; 4-9 declare, after 13, 47, 35, 99, 158
+    and 70 s of probe time. The run uses 4: with the endgame 2 mm short of the estimate it found
+    the source at 10 s and never declared, P(source within 3.5 mm) staying at 0.96-0.98 from both
+    views (docs/results_poisson.md, the third pass).)"""
+    r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, fake={"noise": "poisson", "seed": 4})
     assert step_caps(r.setup, r.run.controller) == (0, SETUP.budget_steps, SETUP.budget_steps)
     assert r.go() == EXIT_LOCALIZED
     s = r.summary

@@ -54,7 +54,7 @@ N_STATS = 4
 EMPTY, DONE, PENDING = 0, 1, 2
 
 BAYES_POSTERIOR_SCHEMA = {
-    "particles": Field(int, 1024, "particles per arm", low=16, high=100000),
+    "particles": Field(int, 512, "particles per arm", low=16, high=100000),
     "ess_fraction": Field(float, 0.5, "resample and move when the ESS falls below this fraction of the particles",
                           low=0.05, high=0.99),
     "mh_steps": Field(int, 2, "MH moves owed per particle after each resampling", low=0, high=100),
