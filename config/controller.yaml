@@ -143,9 +143,8 @@ bayes_prior:
 bayes_posterior:
   # The particle filter (control/bayes_posterior.py): particles over position and log
   # activity, exact likelihood of every reading, tempering, resampling and MH moves.
-  particles: 512          # 1024 found more sources at 70 mm (83 and 90 of 128 against 74) but fewer
-                          # at 30 mm, at activity 4 by 120 s and at activity 0.5: the MH budget per
-                          # cycle is fixed, so each particle gets half the moves (docs/results_poisson.md)
+  particles: 512          # 1024 found no more overall (more at 70 mm, fewer elsewhere; with twice
+                          # the MH budget no more at 70 mm, in 3x the time) (docs/results_poisson.md)
   ess_fraction: 0.5       # resample when the effective sample size falls below half
   mh_steps: 2             # MH moves owed per particle after a resampling
   background_moves: 32    # ... and per arm and cycle besides, so the cloud keeps exploring
