@@ -20,7 +20,7 @@
   <arg name="arm" default="PSM1"/>
   <!-- The default source: the episodes' nominal target (45 mm from the start tip, 30 deg off its
        axis), four times the paper's Co-57 check source: with Poisson counting the node's default
-       mode (bayes) localises it in 32 of 32 seeded evaluation runs within 120 s of probe time,
+       mode (bayes) localises it in 31 of 32 seeded evaluation runs within 120 s of probe time,
        median 9 s (docs/results_poisson.md). activity_scale:=1 is the check source itself. -->
   <arg name="target" default="0.0225 0.0 -0.1849"/>
   <arg name="activity_scale" default="4"/>

@@ -5,11 +5,13 @@ Poisson counts.
 The source: the episodes' nominal target (45 mm from the start tip, 30 deg off its axis) at four
 times the paper's check source, the node believing Poisson counting and nothing about the
 activity (its prior spans 0.1x-20x). There the batched evaluation of the same controller finds
-the source in every one of 32 seeded runs within 120 s of probe time and declares it truly
-(docs/results_poisson.md), so the run here must too: a miss, an abort or a declaration away from
-the source is a fault of the ROS path (counts and dwell from ProbeReading, the servo stream, the
-step budget), not bad luck. Also held: the counts the probe sent are the record's, the posterior
-reaches RViz as a point cloud, the record is complete, and the lockstep clock dropped nobody.
+the source in 31 of 32 seeded runs within 120 s of probe time and declares 31 truly; the other
+declared 6.6 mm away, its readings favouring the wrong place (docs/results_poisson.md traces
+it). The probe's noise here is seeded and the clock is the lockstep one, so the run does not
+depend on the machine's load: a miss, an abort or a declaration away from the source points at
+the ROS path (counts and dwell from ProbeReading, the servo stream, the step budget) first. Also
+held: the counts the probe sent are the record's, the posterior reaches RViz as a point cloud,
+the record is complete, and the lockstep clock dropped nobody.
 """
 import os
 import sys
