@@ -13,7 +13,7 @@ from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.run.geometry import estimate_geometry, retract_pose
 from dvrk_radioguide.run.markers import cone_segments, heat_colour
 from dvrk_radioguide.run.outcomes import LocalizeError
-from dvrk_radioguide.run.servo_stream import (check_servo_jump, next_reading_time, servo_schedule, servo_setpoints,
+from dvrk_radioguide.run.servo_stream import (next_reading_time, servo_jump_reason, servo_schedule, servo_setpoints,
                                               ticks_per_decision)
 from dvrk_radioguide.run.operator_console import (OperatorAbort, Prompter, format_step_line, format_summary,
                                               parse_answer, stdin_is_console)
@@ -102,15 +102,17 @@ def test_setpoints_interpolate_linearly_to_the_goal():
 
 def test_jump_check():
     q = np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
-    assert np.allclose(check_servo_jump(q, q + 0.01, q), q + 0.01)
+    assert servo_jump_reason(q, q + 0.01, q) is None
     far = q.copy()
     far[4] += 0.95 * psm_model.SERVO_TRACKING_TOLERANCE[4]
-    with pytest.raises(LocalizeError, match="outer_wrist_pitch"):
-        check_servo_jump(q, far)
+    what, text = servo_jump_reason(q, far)
+    assert what == "measured" and "outer_wrist_pitch" in text and "too far from the measured" in text
     step = q.copy()
     step[2] += 0.6 * psm_model.SERVO_TRACKING_TOLERANCE[2]  # within 0.9 tol of measured, > 0.5 tol step
-    with pytest.raises(LocalizeError, match="previous setpoint"):
-        check_servo_jump(q, step, q_previous=q)
+    what, text = servo_jump_reason(q, step, q_previous=q)
+    assert what == "previous setpoint" and "outer_insertion" in text
+    with pytest.raises(LocalizeError):
+        servo_jump_reason(q, [np.nan] * 6)
 
 
 # -- geometry -------------------------------------------------------------------------------------

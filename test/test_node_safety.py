@@ -209,7 +209,7 @@ def test_params_defaults_and_clock_dependent_bounds():
     s = read_params({}, use_sim_time=True, clock_step=0.005)
     assert s["max_js_age"] == pytest.approx(0.4) and s["reading_timeout"] == pytest.approx(4.0)
     assert s["stream_margin"] == pytest.approx(0.012)
-    assert p["stream_min_spacing"] == pytest.approx(0.5)
+    assert p["stream_min_spacing"] == pytest.approx(0.5) and p["servo_settle"] == pytest.approx(0.1)
     g = read_params({"max_js_age": 0.05, "auto_confirm": "true", "dry_run": 1, "rate": 20,
                      "start_joints": "[0, 0, 0.1, 0, 0, 0]", "policy": "", "activity_scale": ""})
     assert g["max_cp_age"] == 0.05 and g["auto_confirm"] is True and g["dry_run"] is True
@@ -230,6 +230,7 @@ def test_params_defaults_and_clock_dependent_bounds():
     ({"rate": 200, "servo_rate": 100}, "~servo_rate"),
     ({"max_js_age": 0.0}, "~max_js_age"),
     ({"stream_min_spacing": 1.5}, "~stream_min_spacing: 1.5 is out of range"),
+    ({"servo_settle": -0.1}, "~servo_settle: -0.1 is out of range"),
     ({"config": ["a"]}, "~config: expected a string"),
 ])
 def test_params_errors_name_the_parameter_and_the_fix(private, words):

@@ -79,6 +79,21 @@ def test_a_frozen_joint_state_the_arm_has_left_fails_the_jump_check(tmp_path):
     assert s["t_abort"] - onset[0] <= MAX_AGE and r.commands(after=s["t_abort"]) == []
 
 
+def test_an_arm_that_trails_its_stream_is_waited_for_not_jumped_over(tmp_path):
+    # A slower servo loop (5 Hz bandwidth, half the mock's) still follows the Phase I reorients
+    # but ends a large one farther behind its last setpoint than the jump check allows: the first
+    # setpoint of the next decision waits for it (nothing sent meanwhile) instead of aborting.
+    slow = {"joint_model": {"bandwidth_hz": 5.0}}
+    r = Run(tmp_path / "no_wait", retract_mm=0, servo_settle=0.0, fake=slow)
+    assert r.go() == EXIT_ROBOT
+    assert r.summary["abort_kind"] == "servo_jump" and "too far from the measured" in r.summary["abort_reason"]
+    r = Run(tmp_path / "wait", retract_mm=0, fake=slow)
+    assert r.go() == 0
+    s = r.summary
+    assert s["outcome"] == "localized" and s["safety"]["settle_waits"] >= 1
+    assert r.fake.fake_arm.operating_state()[0] == "ENABLED"  # the arm never faulted
+
+
 def test_a_fault_names_the_error_text_and_the_state(tmp_path):
     r = Run(tmp_path, retract_mm=0)
     _inject_in_phase_one(r, "fault")

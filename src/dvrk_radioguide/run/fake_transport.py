@@ -351,13 +351,15 @@ class FakeTransport(Transport):
     safety envelope's ``check_setpoint``; False in a dry run); ``arm_state``: "disabled" (as a
     console starts), "enabled" or "homed" (ready for a dry run); ``arm_present`` /
     ``probe_present``: whether the arm answers and the probe topic has a publisher; ``noise``:
-    the simulated probe's noise kind (default config/probe.yaml's), ``seed`` its seed.
+    the simulated probe's noise kind (default config/probe.yaml's), ``seed`` its seed;
+    ``joint_model``: values that replace config/mock_psm.yaml's servo tracking (e.g. a slower arm,
+    ``{"bandwidth_hz": 4.0}``).
     """
 
     def __init__(self, target, arm_name="PSM1", guard=None, commands=True, arm_state="disabled",
                  arm_present=True, probe_present=True, mock_rate=100.0, probe_rate=10.0, probe_phase_s=0.005,
                  noise=None, seed=0, initial_jp=None, start_time=1000.0, reading_topic="/gamma_probe/reading",
-                 instrument=psm_model.DEFAULT_INSTRUMENT, probe_params=None):
+                 instrument=psm_model.DEFAULT_INSTRUMENT, probe_params=None, joint_model=None):
         self.t = float(start_time)
         self.t0 = self.t
         self.tick_s = 1.0 / mock_rate
@@ -378,7 +380,7 @@ class FakeTransport(Transport):
         self._probe_nan_once = False
         section = config.load_config(paths.config_file("mock_psm.yaml"),
                                      {"joint_model": JOINT_MODEL_SCHEMA})["joint_model"]
-        joint_model = ServoJointModel.from_config(dict(section, dt=self.tick_s))
+        joint_model = ServoJointModel.from_config(dict(section, **dict(joint_model or {}, dt=self.tick_s)))
         self._arm = FakeArm(self, arm_name, joint_model, [0.0] * 6 if initial_jp is None else initial_jp,
                             commands=commands, guard=guard, present=arm_present)
         # The console's kinematics: its measured_cp and the probe's true pose follow its instrument.

@@ -49,7 +49,7 @@ from .outcomes import (EXIT_BAD_PARAMS, EXIT_LOCALIZED, EXIT_NOT_LOCALIZED, EXIT
 from .params import ParamError, read_params
 from .run_record import StepLog, file_sha256, make_summary, new_record_dir, period_stats, write_summary
 from .run_report import write_report
-from .servo_stream import check_servo_jump, next_reading_time, servo_schedule, servo_setpoints
+from .servo_stream import next_reading_time, servo_jump_reason, servo_schedule, servo_setpoints
 from .startup import RunSetup, startup_message
 from .transport import CommandRefused, CommandsDisabled, StaleData
 from .watchdog import REJECT_KINDS, watchdog
@@ -66,6 +66,11 @@ KINEMATICS_SAMPLES, KINEMATICS_SAMPLE_S = 5, 0.02
 #: between looks at the readings; the watchdog's period while a move_jp runs.
 PROBE_POLL_S, TEXT_POLL_S, FAULT_POLL_S = 0.1, 0.02, 0.005
 READING_WATCHDOG_S, READING_POLL_S, MOVE_POLL_S = 0.01, 0.005, 0.02
+#: While a decision waits for the arm to finish following its last stream: a look at measured_js
+#: every SETTLE_POLL_S, and how long the measured joints may stand still, or measured_js stay
+#: silent, before the wait ends (three periods of the dVRK's 100 Hz measured_js: an arm this far
+#: from its setpoint that does not move is not following, or its joint state has frozen).
+SETTLE_POLL_S, SETTLE_STILL_S = 0.005, 0.03
 
 #: Particles of the Bayesian posterior shown in RViz (the most probable ones).
 POSTERIOR_MARKER_POINTS = 200
@@ -127,7 +132,7 @@ class LocalizeRun:
         self.decision_ms = []
         self.decision_times = []
         self.node_counts = {"node_checked": 0, "node_clipped": 0, "node_refused": 0, "setpoints_checked": 0,
-                            "stream_retimed": 0}
+                            "stream_retimed": 0, "settle_waits": 0}
         self.dry_setpoints = 0
         self._dry_prev = None
         self._used_reading = 0    # index of the last probe reading a decision used
@@ -478,29 +483,12 @@ class LocalizeRun:
             phase = int(decision.phase[0])
             localized = bool(decision.localized[0])
             done = bool(decision.done[0]) or localized
-            q_next = decision.q_setpoint[0].detach().cpu().numpy().astype(float)
-            # The last gate: the decision against the joints measured now.
-            q_now = self.measured_q()
-            q_safe, verdict = self.envelope.filter(q_now, q_next)
-            self.node_counts["node_checked"] += 1
-            if q_safe is None:
-                self.node_counts["node_refused"] += 1
-                raise self._abort("the safety envelope refused the command of step %d: %s" % (
-                    self.moved + 1, verdict.reason), EXIT_ROBOT, "envelope")
-            if verdict.status == "clipped":
-                self.node_counts["node_clipped"] += 1
-                q_next = q_safe
+            q_next, setpoints = self._gate(decision.q_setpoint[0].detach().cpu().numpy().astype(float), last_cmd)
             # Stream this decision's setpoints, timed to end just before the reading that follows.
             probe_t = self.probe_period()
             wanted = last_stamp + period - 0.25 * min(period, probe_t)
             recent = t.reading_stamps()[-10:] or [last_stamp]
             next_reading = next_reading_time(recent, wanted, probe_t)
-            try:
-                setpoints = servo_setpoints(last_cmd, q_next, s.ticks)
-                # A dry run's arm stands still: its stream is checked against the pose it would have.
-                check_servo_jump(last_cmd if s.dry_run else q_now, setpoints[0], last_cmd)
-            except LocalizeError as exc:
-                raise self._abort(str(exc), EXIT_ROBOT, "servo_jump")
             fraction = self.envelope.step_fraction(last_cmd, setpoints)
             times = servo_schedule(t.now(), next_reading, s.ticks, servo_period, margin=p["stream_margin"],
                                    min_spacing=p["stream_min_spacing"], rate_fraction=fraction)
@@ -548,6 +536,57 @@ class LocalizeRun:
         self.final_tip = self.tip_now()[0]
         self.set_status(state="holding", phase=PHASE_NAMES[PHASE_DONE])
         return outcome, reason
+
+    def _gate(self, q_decision, last_cmd):
+        """The last gate of one decision: ``(q_next, setpoints)`` to stream, or RunAborted.
+
+        The decision passes the safety envelope against the joints measured now, and the first of
+        its interpolated setpoints must be within the servo-jump limit of them. An arm still
+        finishing the previous stream (a Phase I reorient turns the wrist up to ~70 deg in one
+        cycle; the arm trails its setpoints by its tracking lag, and measured_js is up to one
+        publishing period old) is waited for, up to ``~servo_settle`` s, with nothing sent: the
+        arm keeps its last setpoint. An arm that does not come within the limit in that time, whose
+        measured joints stop changing, or whose measured_js has gone silent, fails the check. A dry run's arm stands still: its
+        stream is checked against the pose it would have.
+        """
+        s, t = self.setup, self.transport
+        q_now = self.measured_q()
+        start = still_since = t.now()
+        waited = False
+        while True:
+            q_safe, verdict = self.envelope.filter(q_now, q_decision)
+            if q_safe is None:
+                self.node_counts["node_checked"] += 1
+                self.node_counts["node_refused"] += 1
+                raise self._abort("the safety envelope refused the command of step %d: %s" % (
+                    self.moved + 1, verdict.reason), EXIT_ROBOT, "envelope")
+            q_next = q_safe if verdict.status == "clipped" else q_decision
+            try:
+                setpoints = servo_setpoints(last_cmd, q_next, s.ticks)
+                jump = servo_jump_reason(last_cmd if s.dry_run else q_now, setpoints[0], last_cmd)
+            except LocalizeError as exc:
+                raise self._abort(str(exc), EXIT_ROBOT, "servo_jump")
+            now = t.now()
+            received = self.arm.health()["js_received"]
+            silent = received is None or now - received > SETTLE_STILL_S
+            if jump is None or jump[0] != "measured" or now - start >= s.params["servo_settle"] \
+                    or now - still_since > SETTLE_STILL_S or silent:
+                break
+            waited = True
+            t.sleep(SETTLE_POLL_S)
+            self._watchdog("the wait for the arm to follow its setpoint")
+            q_prev, q_now = q_now, self.measured_q()
+            if np.any(q_now != q_prev):
+                still_since = t.now()
+        self.node_counts["node_checked"] += 1
+        if verdict.status == "clipped":
+            self.node_counts["node_clipped"] += 1
+        if waited:
+            self.node_counts["settle_waits"] += 1
+        if jump is not None:
+            waited_text = " (after waiting %.0f ms for the arm)" % (1e3 * (t.now() - start)) if waited else ""
+            raise self._abort(jump[1] + waited_text, EXIT_ROBOT, "servo_jump")
+        return q_next, setpoints
 
     def retract(self):
         s = self.setup

@@ -92,6 +92,8 @@ PARAMS = collections.OrderedDict([
     ("stream_min_spacing", Field(float, 0.5, "a late decision's setpoints may be squeezed down to this fraction "
                                              "of the nominal spacing (1: never; the envelope's speeds bound it "
                                              "too)", 0.1, 1.0)),
+    ("servo_settle", Field(float, 0.1, "longest wait (s) for the arm to come within the servo-jump limit of a "
+                                       "decision's first setpoint, nothing sent meanwhile (0: no wait)", 0.0, 1.0)),
     ("reading_topic", Field(str, "/gamma_probe/reading", "dvrk_radioguide/ProbeReading topic")),
     ("bag", Field(bool, True, "write run.bag")),
     ("bag_joint_rate", Field(float, 100.0, "largest rate (Hz) of the measured_js samples run.bag keeps",

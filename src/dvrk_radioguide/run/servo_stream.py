@@ -6,7 +6,7 @@
   that the last lands just before the next probe reading is due (the reading is then taken at
   the pose just commanded, as in the batched simulator, where a reading follows each step);
 - ``servo_setpoints``: the setpoints themselves (``joint_model.interpolate_setpoints``, the
-  simulator's own interpolation) and ``check_servo_jump``, which refuses a first setpoint the
+  simulator's own interpolation) and ``servo_jump_reason``, which refuses a first setpoint the
   arm could not follow within the dVRK's PID tracking tolerance.
 """
 import numpy as np
@@ -79,11 +79,12 @@ def servo_setpoints(q_from, q_to, ticks):
     return interpolate_setpoints(finite_vector(q_from, 6, "q_from"), finite_vector(q_to, 6, "q_to"), int(ticks))
 
 
-def check_servo_jump(q_measured, q_setpoint, q_previous=None, fraction=0.9, step_fraction=0.5):
-    """Return ``q_setpoint`` or raise LocalizeError when the arm would see a jump: the setpoint
-    farther from ``q_measured`` than ``fraction`` of the dVRK's PID tracking tolerance on any
-    joint (the real PSM faults beyond the tolerance), or farther from the previous setpoint
-    ``q_previous`` than ``step_fraction`` of it (one servo tick must be a small step)."""
+def servo_jump_reason(q_measured, q_setpoint, q_previous=None, fraction=0.9, step_fraction=0.5):
+    """``None`` when ``q_setpoint`` may be sent, else ``(what, text)``: ``what`` is "measured" when
+    the setpoint is farther from ``q_measured`` than ``fraction`` of the dVRK's PID tracking
+    tolerance on some joint (the real PSM faults beyond the tolerance), "previous setpoint" when
+    it is farther from ``q_previous`` than ``step_fraction`` of it (one servo tick must be a small
+    step). ``text`` names the joints, the values and the limit."""
     q_measured = finite_vector(q_measured, 6, "q_measured")
     q_setpoint = finite_vector(q_setpoint, 6, "q_setpoint")
     tol = psm_model.SERVO_TRACKING_TOLERANCE
@@ -94,7 +95,8 @@ def check_servo_jump(q_measured, q_setpoint, q_previous=None, fraction=0.9, step
         excess = np.abs(q_setpoint - ref) > limit
         if np.any(excess):
             joints = [psm_model.JOINT_NAMES[i] for i in np.nonzero(excess)[0]]
-            raise LocalizeError("servo setpoint jump on %s: %s is too far from the %s %s (limit %s)" % (
+            return what, "servo setpoint jump on %s: %s is too far from the %s %s (limit %s)" % (
                 ", ".join(joints), np.round(q_setpoint, 4).tolist(), what, np.round(ref, 4).tolist(),
-                np.round(limit, 4).tolist()))
-    return q_setpoint
+                np.round(limit, 4).tolist())
+    return None
+
