@@ -13,8 +13,8 @@ from dvrk_radioguide.robot import psm_model
 from dvrk_radioguide.run.geometry import estimate_geometry, retract_pose
 from dvrk_radioguide.run.markers import cone_segments, heat_colour
 from dvrk_radioguide.run.outcomes import LocalizeError
-from dvrk_radioguide.run.servo_stream import (next_reading_time, servo_jump_reason, servo_schedule, servo_setpoints,
-                                              ticks_per_decision)
+from dvrk_radioguide.run.servo_stream import (next_reading_time, servo_jump_fraction, servo_jump_reason, servo_schedule,
+                                              servo_setpoints, ticks_per_decision)
 from dvrk_radioguide.run.operator_console import (OperatorAbort, Prompter, format_step_line, format_summary,
                                               parse_answer, stdin_is_console)
 from dvrk_radioguide.run import run_record
@@ -107,6 +107,8 @@ def test_jump_check():
     far[4] += 0.95 * psm_model.SERVO_TRACKING_TOLERANCE[4]
     what, text = servo_jump_reason(q, far)
     assert what == "measured" and "outer_wrist_pitch" in text and "too far from the measured" in text
+    assert servo_jump_fraction(q, far) == pytest.approx(0.95 / 0.9)
+    assert servo_jump_fraction(q, q) == 0.0
     step = q.copy()
     step[2] += 0.6 * psm_model.SERVO_TRACKING_TOLERANCE[2]  # within 0.9 tol of measured, > 0.5 tol step
     what, text = servo_jump_reason(q, step, q_previous=q)

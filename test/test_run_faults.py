@@ -87,10 +87,12 @@ def test_an_arm_that_trails_its_stream_is_waited_for_not_jumped_over(tmp_path):
     r = Run(tmp_path / "no_wait", retract_mm=0, servo_settle=0.0, fake=slow)
     assert r.go() == EXIT_ROBOT
     assert r.summary["abort_kind"] == "servo_jump" and "too far from the measured" in r.summary["abort_reason"]
+    assert r.summary["safety"]["jump_fraction_max"] > 1.0
     r = Run(tmp_path / "wait", retract_mm=0, fake=slow)
     assert r.go() == 0
     s = r.summary
     assert s["outcome"] == "localized" and s["safety"]["settle_waits"] >= 1
+    assert s["safety"]["jump_fraction_max"] > 1.0  # the first look: the arm had not arrived yet
     assert r.fake.fake_arm.operating_state()[0] == "ENABLED"  # the arm never faulted
 
 

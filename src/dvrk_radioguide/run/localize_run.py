@@ -49,7 +49,8 @@ from .outcomes import (EXIT_BAD_PARAMS, EXIT_LOCALIZED, EXIT_NOT_LOCALIZED, EXIT
 from .params import ParamError, read_params
 from .run_record import StepLog, file_sha256, make_summary, new_record_dir, period_stats, write_summary
 from .run_report import write_report
-from .servo_stream import next_reading_time, servo_jump_reason, servo_schedule, servo_setpoints
+from .servo_stream import (next_reading_time, servo_jump_fraction, servo_jump_reason, servo_schedule,
+                           servo_setpoints)
 from .startup import RunSetup, startup_message
 from .transport import CommandRefused, CommandsDisabled, StaleData
 from .watchdog import REJECT_KINDS, watchdog
@@ -133,6 +134,7 @@ class LocalizeRun:
         self.decision_times = []
         self.node_counts = {"node_checked": 0, "node_clipped": 0, "node_refused": 0, "setpoints_checked": 0,
                             "stream_retimed": 0, "settle_waits": 0}
+        self.jump_fraction_max = 0.0  # the first setpoints' largest share of the jump limit, before any wait
         self.dry_setpoints = 0
         self._dry_prev = None
         self._used_reading = 0    # index of the last probe reading a decision used
@@ -566,6 +568,8 @@ class LocalizeRun:
                 jump = servo_jump_reason(last_cmd if s.dry_run else q_now, setpoints[0], last_cmd)
             except LocalizeError as exc:
                 raise self._abort(str(exc), EXIT_ROBOT, "servo_jump")
+            if not waited and not s.dry_run:
+                self.jump_fraction_max = max(self.jump_fraction_max, servo_jump_fraction(q_now, setpoints[0]))
             now = t.now()
             received = self.arm.health()["js_received"]
             silent = received is None or now - received > SETTLE_STILL_S
@@ -784,6 +788,7 @@ class LocalizeRun:
         now = t.now()
         dms = np.asarray(self.decision_ms, dtype=float)
         safety = dict(self.node_counts)
+        safety["jump_fraction_max"] = round(self.jump_fraction_max, 4)
         safety.update({"controller_%s" % k: int(v) for k, v in self.controller.envelope.counts.items()})
         if s.dry_run:
             safety["dry_run_setpoints"] = self.dry_setpoints

@@ -59,7 +59,9 @@ SUMMARY_FIELDS = collections.OrderedDict([
     ("cycle_period", ("dict", False, "decision period statistics, ms: mean, std, p99, max, n")),
     ("decision_time", ("dict", False, "controller.act compute time, ms: mean, p99, max")),
     ("safety", ("dict", False, "envelope counts: node_checked, node_clipped, node_refused (the node's last "
-                               "gate), setpoints_checked (per servo_jp), controller_ok/clipped/refused")),
+                               "gate), setpoints_checked (per servo_jp), stream_retimed, settle_waits, "
+                               "jump_fraction_max (the first setpoints' largest share of the servo-jump "
+                               "limit), controller_ok/clipped/refused")),
     ("rejected_js", ("dict", False, "measured_js samples rejected by the node, by reason (non_finite, "
                                     "wrong_length, bad_names, time_backwards), and rejected_cp")),
     ("probe_config_path", ("str", False, "probe model file the controller believed (~probe_config)")),

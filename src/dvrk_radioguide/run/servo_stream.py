@@ -79,6 +79,15 @@ def servo_setpoints(q_from, q_to, ticks):
     return interpolate_setpoints(finite_vector(q_from, 6, "q_from"), finite_vector(q_to, 6, "q_to"), int(ticks))
 
 
+def servo_jump_fraction(q_measured, q_setpoint, fraction=0.9):
+    """How far ``q_setpoint`` is from ``q_measured`` as a share of the jump limit against the
+    measured joints (``fraction`` of the PID tracking tolerance), the largest over the joints:
+    above 1 ``servo_jump_reason`` refuses it."""
+    q_measured = finite_vector(q_measured, 6, "q_measured")
+    q_setpoint = finite_vector(q_setpoint, 6, "q_setpoint")
+    return float(np.max(np.abs(q_setpoint - q_measured) / (fraction * psm_model.SERVO_TRACKING_TOLERANCE)))
+
+
 def servo_jump_reason(q_measured, q_setpoint, q_previous=None, fraction=0.9, step_fraction=0.5):
     """``None`` when ``q_setpoint`` may be sent, else ``(what, text)``: ``what`` is "measured" when
     the setpoint is farther from ``q_measured`` than ``fraction`` of the dVRK's PID tracking
