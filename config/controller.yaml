@@ -164,7 +164,7 @@ bayes_posterior:
 
 bayes_planner:
   # Candidate poses scored by information per second (control/bayes_planner.py).
-  targets: 8
+  targets: 8              # 16 spread the search wider: 0.70 at 70 mm, lower at 30 and 50 mm (docs/results_poisson.md)
   standoffs_mm: [30.0, 15.0, 6.0]
   max_travel_mm: 60.0     # candidates on the line from the tip; those down the shaft are never cut short
   retreat_mm: [20.0, 40.0] # and the tip drawn back along the shaft, the wrist straight
