@@ -548,8 +548,8 @@ class LocalizeRun:
         cycle; the arm trails its setpoints by its tracking lag, and measured_js is up to one
         publishing period old) is waited for, up to ``~servo_settle`` s, with nothing sent: the
         arm keeps its last setpoint. An arm that does not come within the limit in that time, whose
-        measured joints stop changing, or whose measured_js has gone silent, fails the check. A dry run's arm stands still: its
-        stream is checked against the pose it would have.
+        measured joints stop changing, or whose measured_js has gone silent, fails the check. A dry
+        run's arm stands still: its stream is checked against the pose it would have, without a wait.
         """
         s, t = self.setup, self.transport
         q_now = self.measured_q()
@@ -573,7 +573,7 @@ class LocalizeRun:
             now = t.now()
             received = self.arm.health()["js_received"]
             silent = received is None or now - received > SETTLE_STILL_S
-            if jump is None or jump[0] != "measured" or now - start >= s.params["servo_settle"] \
+            if jump is None or s.dry_run or jump[0] != "measured" or now - start >= s.params["servo_settle"] \
                     or now - still_since > SETTLE_STILL_S or silent:
                 break
             waited = True
