@@ -570,11 +570,12 @@ class LocalizeRun:
                 raise self._abort(str(exc), EXIT_ROBOT, "servo_jump")
             if not waited and not s.dry_run:
                 self.jump_fraction_max = max(self.jump_fraction_max, servo_jump_fraction(q_now, setpoints[0]))
+            if jump is None or s.dry_run or jump[0] != "measured":
+                break
             now = t.now()
             received = self.arm.health()["js_received"]
-            silent = received is None or now - received > SETTLE_STILL_S
-            if jump is None or s.dry_run or jump[0] != "measured" or now - start >= s.params["servo_settle"] \
-                    or now - still_since > SETTLE_STILL_S or silent:
+            if now - start >= s.params["servo_settle"] or now - still_since > SETTLE_STILL_S \
+                    or received is None or now - received > SETTLE_STILL_S:
                 break
             waited = True
             t.sleep(SETTLE_POLL_S)

@@ -108,4 +108,3 @@ def servo_jump_reason(q_measured, q_setpoint, q_previous=None, fraction=0.9, ste
                 ", ".join(joints), np.round(q_setpoint, 4).tolist(), what, np.round(ref, 4).tolist(),
                 np.round(limit, 4).tolist())
     return None
-
