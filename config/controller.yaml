@@ -164,7 +164,11 @@ bayes_posterior:
 
 bayes_planner:
   # Candidate poses scored by information per second (control/bayes_planner.py).
-  targets: 8              # 16 spread the search wider: 0.70 at 70 mm, lower at 30 and 50 mm (docs/results_poisson.md)
+  # Posterior draws the candidate poses are built around: 8, and more for a wider prior, as its
+  # cross-section, 8 x (sigma / 35 mm)^2: 8 at 30 mm, 16 at 50 mm, 32 at the node's 70 mm. 32 draws
+  # at 70 mm found 0.71 of the sources, 8 draws 0.62 (docs/results_poisson.md, "The fifth pass").
+  targets: 8
+  targets_sigma_mm: 35.0
   standoffs_mm: [30.0, 15.0, 6.0]
   max_travel_mm: 60.0     # candidates on the line from the tip; those down the shaft are never cut short
   retreat_mm: [20.0, 40.0] # and the tip drawn back along the shaft, the wrist straight

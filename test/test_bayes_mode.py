@@ -275,6 +275,27 @@ def test_the_planner_leaves_a_pose_below_every_hypothesis():
     assert float(tip[0, 2]) > -0.21
 
 
+@pytest.mark.parametrize("sigma_mm, ref_mm, draws", [(70.0, 35.0, 32), (50.0, 35.0, 16), (30.0, 35.0, 8),
+                                                      (70.0, 0.0, 8), (200.0, 35.0, 256)])
+def test_the_planner_draws_more_targets_for_a_wider_prior(sigma_mm, ref_mm, draws):
+    """targets x (sigma / targets_sigma_mm)^2 draws, never fewer than targets, at most 256; each
+    draw gives the plan its own candidates (1 + 2 per standoff), besides the retreats, stay and keep."""
+    setting = SETUP.noise_setting("poisson")
+    cfg = config(bayes_prior={"sigma_mm": sigma_mm}, bayes_planner={"targets": 8, "targets_sigma_mm": ref_mm})
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise, config=cfg)
+    q0 = torch.as_tensor(SETUP.start_q).reshape(1, 6)
+    ctl.reset(observation(q0, float("nan")))
+    idx = torch.tensor([0])
+    assert ctl.planner.draws(idx) == draws
+    tip, axis = KIN.probe_tip_axis(q0)
+    seen = []
+    build = ctl.planner.candidates
+    ctl.planner.candidates = lambda *a: seen.append(a[2].shape[1]) or build(*a)
+    goal_tip, goal_axis, score = ctl.planner.plan(idx, tip, axis, tip, axis)
+    assert seen == [draws]
+    assert math.isfinite(float(score[0])) and bool(ctl.planner.reach.ok(goal_tip, goal_axis)[0])
+
+
 def test_hybrid_bayes_scans_first_then_searches():
     setting = SETUP.noise_setting("paper")
     res = run_episodes("hybrid_bayes", 30.0, 4, seed=0, noise_setting=setting, setup=SETUP, batch_size=4,

@@ -4,8 +4,8 @@ transport (a fake clock, the pure mock PSM, the simulated probe counting photons
 The probe gives Poisson counts (``ProbeReading``'s counts and dwell); the run feeds them to the
 controller through the ObservationBuilder, follows the mode's own step budget, and records the
 counts and the posterior's radius per step, the posterior as a point cloud among the markers and
-in report.png; its decisions are bit-identical to the batched evaluation's controller fed the
-same observations.
+in report.png; its decisions are the batched evaluation's controller's fed the same
+observations (to the last bits MKL's rounding leaves).
 """
 import numpy as np
 import torch
@@ -84,7 +84,11 @@ def test_a_reading_s_counts_reach_the_observation_only_where_the_probe_gives_the
 
 def test_the_run_decides_exactly_as_the_evaluation_s_bayes_controller(tmp_path):
     """The node's controller and the batched evaluation's, fed the same observations (counts and
-    dwell included), make bit-identical decisions: the same object at batch 1."""
+    dwell included), make the same decisions: the same object at batch 1. The same phase, stop
+    and declaration at every step, the same setpoints to 1e-12 rad: MKL's kernels need not round
+    alike for the same inputs (where a tensor lies in memory may choose the code path), so two
+    controllers' particle weights can differ in their last bits (bit-identical here with
+    MKL_CBWR=COMPATIBLE; without it the setpoints differed by at most 9e-16 rad)."""
     r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, max_steps=80, fake={"noise": "poisson", "seed": 3})
     controller = r.run.controller
     assert isinstance(controller, EnvelopedController) and type(controller.inner) is MODES["bayes"]
@@ -97,4 +101,8 @@ def test_the_run_decides_exactly_as_the_evaluation_s_bayes_controller(tmp_path):
     for obs, decision in seen[1:]:
         again = fresh.act(Observation(*obs))
         for name, a, b in zip(decision._fields, decision, again):
-            assert torch.equal(torch.as_tensor(a), torch.as_tensor(b)), name
+            a, b = torch.as_tensor(a), torch.as_tensor(b)
+            if a.is_floating_point():
+                assert torch.allclose(a, b, rtol=0.0, atol=1e-12), name
+            else:
+                assert torch.equal(a, b), name

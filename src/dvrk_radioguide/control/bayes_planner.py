@@ -1,9 +1,10 @@
 """Where to put the probe next: candidate poses scored by expected information per second.
 
-For each arm the planner draws ``targets`` source hypotheses from the posterior and builds, for
-each, candidate probe poses that point at it: from where the tip is (look only), and at each of
-the ``standoffs_mm`` short of it on the line from the tip (the tip moving at most
-``max_travel_mm`` that way) and on the line from the remote centre of motion (down the shaft).
+For each arm the planner draws source hypotheses from the posterior (``targets``, more for a wide
+prior: a wider region needs more directions to look in) and builds, for each, candidate probe
+poses that point at it: from where the tip is (look only), and at each of the ``standoffs_mm``
+short of it on the line from the tip (the tip moving at most ``max_travel_mm`` that way) and on
+the line from the remote centre of motion (down the shaft).
 The tip drawn back along the shaft (``retreat_mm``), the current pose and the last goal are
 candidates too.
 
@@ -39,7 +40,11 @@ from ..robot import psm_model
 from ..config import Field
 
 BAYES_PLANNER_SCHEMA = {
-    "targets": Field(int, 8, "posterior draws candidate poses are built around", low=1, high=256),
+    "targets": Field(int, 8, "posterior draws candidate poses are built around (at least)", low=1, high=256),
+    # A wider prior needs more directions to look in: the draws grow with its cross-section,
+    # targets x (sigma / targets_sigma_mm)^2 (never fewer than targets, at most 256).
+    "targets_sigma_mm": Field(float, 0.0, "prior sigma at which the draws start to grow as sigma^2 "
+                              "(mm; 0: always targets)", low=0.0, high=1000.0),
     "standoffs_mm": Field(list, [30.0, 15.0, 6.0], "candidate tips this far short of a draw (mm)", low=0.0),
     "max_travel_mm": Field(float, 60.0, "a candidate tip on the line from the tip is at most this far from "
                            "the current tip (mm)", low=1.0, high=500.0),
@@ -165,6 +170,15 @@ class BayesPlanner:
         self.dt = float(control_period_s)
         self.box = box  # callable tip (k, ..., 3) m, idx -> bool, or None
 
+    def draws(self, idx):
+        """How many posterior draws the candidates of arms idx are built around: one number for
+        the batch, set by its widest prior."""
+        n, ref = self.cfg["targets"], self.cfg["targets_sigma_mm"]
+        if ref <= 0.0:
+            return n
+        sigma = float(self.post.prior_sigma[idx].max())
+        return int(min(256, max(n, round(n * (sigma / ref) ** 2))))
+
     def information(self, idx, tip_mm, axis, horizon_s):
         """Lower bound (k, C) on the information of a horizon's readings at candidate poses
         tip_mm (k, C, 3), axis (k, C, 3), over all particles of arms idx with their weights."""
@@ -222,7 +236,7 @@ class BayesPlanner:
     def plan(self, idx, tip, axis, keep_tip, keep_axis):
         """Goal tip (k, 3) m, axis (k, 3) and its score for arms idx at tip, axis (k, 3)."""
         cfg = self.cfg
-        targets = self.post.sample(cfg["targets"], idx)
+        targets = self.post.sample(self.draws(idx), idx)
         c_tip, c_axis = self.candidates(tip, axis, targets, keep_tip, keep_axis)
         info = self.information(idx, 1e3 * c_tip, c_axis, cfg["horizon_s"])
         move = (c_tip - tip[:, None]).norm(dim=-1) * 1e3 / cfg["tip_speed_mm_s"]
