@@ -11,11 +11,11 @@ candidates too.
 Score of a candidate c: the expected information of the readings of a horizon ``horizon_s``
 taken at c about the source (position and activity), divided by horizon + travel time. The
 information is the pairwise lower bound of Kolchinsky and Tracey (2017) on the mutual information
-between the source and the reading, over ``mi_samples`` equally weighted posterior draws theta_m:
+between the source and the reading, over the posterior's particles theta_i with their weights w_i:
 
-    I(c) >= -1/M sum_i log( 1/M sum_j exp(-D_B(y | theta_i, c ; y | theta_j, c)) )
+    I(c) >= -sum_i w_i log( sum_j w_j exp(-D_B(y | theta_i, c ; y | theta_j, c)) )
 
-with D_B the Bhattacharyya distance between the reading's distributions under two draws:
+with D_B the Bhattacharyya distance between the reading's distributions under two particles:
 (sqrt(mu_i) - sqrt(mu_j))^2 / 2 for Poisson counts of means mu = lam tau, and the Gaussian
 formula for the paper-like noise (n readings of variance v(lam) averaged). Why this bound: it
 needs no truncation of the count sum (near the source a horizon holds hundreds of counts), it

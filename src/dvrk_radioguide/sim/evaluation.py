@@ -526,7 +526,8 @@ def write_results(rows, per_episode, out_dir, setup):
 
 # -- command line ---------------------------------------------------------------------------------
 
-def _positive_int(text):
+def positive_int(text):
+    """argparse type: a whole number >= 1 (the command-line tools share it)."""
     try:
         value = int(text)
     except ValueError:
@@ -576,7 +577,7 @@ def build_parser(setup=None):
     parser.add_argument("--mode", nargs="+", choices=sorted(MODES), default=["scan"], help="modes to evaluate")
     parser.add_argument("--sigma-mm", nargs="+", type=_number(0.0, False, "--sigma-mm"), default=sigmas,
                         help="target spreads (standard deviation, mm); default %s" % sigmas)
-    parser.add_argument("--runs", type=_positive_int, default=ev["runs"], help="episodes per mode and spread")
+    parser.add_argument("--runs", type=positive_int, default=ev["runs"], help="episodes per mode and spread")
     parser.add_argument("--seed", type=_seed, default=ev["seed"], help="seed of targets and noise")
     parser.add_argument("--noise", choices=NOISE_NAMES, default="paper",
                         help="paper: the paper-like low noise; poisson: counting statistics")
@@ -591,7 +592,7 @@ def build_parser(setup=None):
                         help="paper noise: relative Gaussian sd, fraction of the rate")
     parser.add_argument("--out", default=os.path.join("results", "evaluation"), help="output directory")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
-    parser.add_argument("--batch-size", type=_positive_int, default=ev["batch_size"],
+    parser.add_argument("--batch-size", type=positive_int, default=ev["batch_size"],
                         help="arms simulated together")
     parser.add_argument("--dtype", choices=("float64", "float32"), default=ev["dtype"])
     parser.add_argument("--time-budget-s", type=_number(0.0, True, "--time-budget-s"), default=None,
@@ -604,7 +605,7 @@ def build_parser(setup=None):
                              "(each cell's target spread, the prior that knows what the targets' spread is) or a "
                              "number")
     parser.add_argument("--no-plot", action="store_true", help="no success-versus-time PNG")
-    parser.add_argument("--threads", type=_positive_int, default=1,
+    parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch CPU threads (1: on a shared 2-core machine 2 threads were 5x slower)")
     parser.add_argument("--config", default=None, help="episodes config (default config/episodes.yaml)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
