@@ -43,6 +43,8 @@ NODE_TOPICS = {
     "markers": (MarkerArray, 2, True),
     "dry_run/servo_jp": (JointState, 20, False),
 }
+#: Wall time (s) the node waits after its run before it exits, so that its last messages leave.
+FINAL_FLUSH_S = 0.5
 #: How a marker kind of ``run.markers`` is drawn.
 MARKER_TYPES = {marker_specs.ARROW: Marker.ARROW, marker_specs.LINE_LIST: Marker.LINE_LIST,
                 marker_specs.LINE_STRIP: Marker.LINE_STRIP, marker_specs.SPHERE_LIST: Marker.SPHERE_LIST,
@@ -317,5 +319,11 @@ def main():
     code = run_localization(rospy.get_param("~", {}), bool(rospy.get_param("/use_sim_time", False)),
                             rospy.get_param("/sim_clock/step", 0.005), RosTransport.for_setup,
                             startup_failed=startup_failed)
+    # The last ~status (the outcome and the record's folder) goes out on a queued publisher's
+    # thread: a process that exits at once can take it along unsent, and whoever watches the
+    # topic (a supervisor, a test) then never learns where the record is. Leave the lockstep
+    # first (the clock need not wait for this), then give the publishers a moment.
+    lockstep.leave()
+    time.sleep(FINAL_FLUSH_S)
     rospy.signal_shutdown("hybrid_localize finished")
     raise SystemExit(code)
