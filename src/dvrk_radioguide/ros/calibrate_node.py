@@ -11,7 +11,7 @@ import rospy
 from ..run.calibration import CalibrationRun, read_calibration_params
 from ..run.localize_run import run_localization
 from . import lockstep
-from .localize_node import RosTransport, startup_failed
+from .localize_node import RosTransport, exit_after_run, startup_failed
 
 NAME = "calibrate_probe"
 
@@ -23,5 +23,4 @@ def main():
                             rospy.get_param("/sim_clock/step", 0.005), RosTransport.for_setup,
                             startup_failed=startup_failed,
                             read=read_calibration_params, run_class=CalibrationRun, name=NAME)
-    rospy.signal_shutdown("%s finished" % NAME)
-    raise SystemExit(code)
+    exit_after_run(code, "%s finished" % NAME)

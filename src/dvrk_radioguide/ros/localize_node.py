@@ -319,11 +319,17 @@ def main():
     code = run_localization(rospy.get_param("~", {}), bool(rospy.get_param("/use_sim_time", False)),
                             rospy.get_param("/sim_clock/step", 0.005), RosTransport.for_setup,
                             startup_failed=startup_failed)
-    # The last ~status (the outcome and the record's folder) goes out on a queued publisher's
-    # thread: a process that exits at once can take it along unsent, and whoever watches the
-    # topic (a supervisor, a test) then never learns where the record is. Leave the lockstep
-    # first (the clock need not wait for this), then give the publishers a moment.
+    exit_after_run(code, "hybrid_localize finished")
+
+
+def exit_after_run(code, reason):
+    """Shut the node down and exit with ``code`` once its last messages have left.
+
+    The last ~status (the outcome and the record's folder) goes out on a queued publisher's
+    thread: a process that exits at once can take it along unsent, and whoever watches the topic
+    (a supervisor, a test) then never learns where the record is. The lockstep is left first
+    (the clock need not wait for this), then the publishers get a moment."""
     lockstep.leave()
     time.sleep(FINAL_FLUSH_S)
-    rospy.signal_shutdown("hybrid_localize finished")
+    rospy.signal_shutdown(reason)
     raise SystemExit(code)
