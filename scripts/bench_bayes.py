@@ -37,7 +37,7 @@ def run(args, print_fn=print):
     setting = setup.noise_setting(args.noise, args.activity_scale)
     kin = default_kinematics(torch.float64, "cpu")
     targets = setup.draw_targets(args.sigma_mm, args.runs, args.seed)
-    repeats = int(getattr(args, "repeats", 1))
+    repeats = args.repeats
     if repeats < 1:
         raise ValueError("repeats must be >= 1, got %d" % repeats)
     passes = [_play(args, setup, setting, kin, targets) for _ in range(repeats)]
