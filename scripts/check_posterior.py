@@ -8,7 +8,8 @@ exact likelihood of the arm's history (``control/posterior_check.py``). Prints o
 per arm and time: the draws' effective sample size, the mass within 10 and 20 mm of the true
 source by each (``is_``, ``pf_``), the mean activity by each, the exact posterior's shares by
 distance from the prior's mean and by activity against the prior's, the true source's log
-posterior against the particles' median, and the tip's distance from the source. The truth is read here, after the controller has acted; the controller never sees it.
+posterior against the particles' median, and the tip's distance from the source. The truth is
+read here, after the controller has acted; the controller never sees it.
 
     scripts/check_posterior.py --sigma-mm 30 --runs 32 --seed 3 --noise poisson --activity-scale 1 \\
         --at-s 30,100,299 --arms 12,20,21,28,30
@@ -59,24 +60,21 @@ class _Watched:
         return getattr(self.inner, name)
 
 
-def _times(text):
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError("expected probe times in s separated by commas, got %r" % text)
-    if not values or any(not 0.0 < v <= 3600.0 for v in values):
-        raise argparse.ArgumentTypeError("probe times must lie in (0, 3600] s, got %r" % text)
-    return values
+def _comma_list(kind, ok, what):
+    """argparse type: values of ``kind`` separated by commas, each passing ``ok`` (``what`` says how)."""
+    def parse(text):
+        try:
+            values = [kind(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            values = []
+        if not values or not all(ok(v) for v in values):
+            raise argparse.ArgumentTypeError("expected %s separated by commas, got %r" % (what, text))
+        return values
+    return parse
 
 
-def _arms(text):
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError("expected arm numbers separated by commas, got %r" % text)
-    if not values or min(values) < 0:
-        raise argparse.ArgumentTypeError("arm numbers must be >= 0, got %r" % text)
-    return values
+_times = _comma_list(float, lambda v: 0.0 < v <= 3600.0, "probe times in (0, 3600] s")
+_arms = _comma_list(int, lambda v: v >= 0, "arm numbers >= 0")
 
 
 def run(args, emit=print):
@@ -88,21 +86,16 @@ def run(args, emit=print):
         raise ValueError("--arms names arm %d but only %d episodes are played" % (max(arms), args.runs))
     sources = torch.as_tensor(setup.draw_targets(args.sigma_mm, args.runs, args.seed), dtype=torch.float64) * 1e3
     at = {int(round(t / 0.1)) for t in args.at_s}
-    rows = []
-
-    def collect(row):
-        rows.append(row)
-        emit(json.dumps(row))
 
     def factory(mode, n, kinematics, params, noise, config=None, device="cpu"):
         return _Watched(make_controller(mode, n, kinematics, params, noise, config=config, device=device),
-                        at, arms, sources, setting.activity_scale, args.draws, collect)
+                        at, arms, sources, setting.activity_scale, args.draws, lambda row: emit(json.dumps(row)))
 
     res = run_episodes(args.mode, args.sigma_mm, args.runs, seed=args.seed, noise_setting=setting, setup=setup,
                        batch_size=args.runs, factory=factory, time_budget_s=max(args.at_s) + 0.1,
                        prior_sigma_mm=args.prior_sigma_mm)
     emit(json.dumps({"found_by_s": round(max(args.at_s) + 0.1, 1), "success": [bool(v) for v in res.success]}))
-    return rows, res
+    return res
 
 
 def main(argv=None):
