@@ -296,7 +296,12 @@ def anytime(results, times_s=ANYTIME_S):
     """The anytime figures of one cell: success by each probe time (with 95 % Wilson intervals),
     the median probe time to success over the successes, and t50, the time by which half of all
     runs had succeeded (None when fewer did)."""
-    t = hit_times_s(results)
+    return anytime_of_hits(hit_times_s(results), times_s)
+
+
+def anytime_of_hits(t, times_s=ANYTIME_S):
+    """``anytime`` of the runs' first-hit probe times ``t`` (s; inf where a run did not succeed)."""
+    t = np.asarray(t, dtype=float)
     runs = len(t)
     # a hit at exactly t counts as by t (steps x 0.1 s is not exact in binary)
     by = {}

@@ -31,8 +31,8 @@ from ..control.modes import controller_config
 from ..control.protocol import NOISE_NAMES
 from ..probe.probe_model import detection_geometry, expected_cps_dist_angle
 from . import episodes as episodes_mod
-from .evaluation import ANYTIME_S, _number, _prior_sigma, _seed, positive_int, wilson_interval
-from .simulator import default_kinematics
+from .evaluation import ANYTIME_S, _number, _prior_sigma, _seed, anytime_of_hits, positive_int
+from .simulator import CONTROL_PERIOD_S, default_kinematics
 
 #: the simulated arm's pace under the searcher's 12 mm setpoint steps (mm per 0.1 s cycle)
 ARM_PACE_MM = 10.0
@@ -132,7 +132,6 @@ def run_free_episodes(sigma_mm, runs, seed, setting, setup=None, config=None, ba
     free = FreeProbeKinematics(dtype)
     generator = torch.Generator().manual_seed(episodes_mod.seed_for(seed, sigma_mm, 1))
     noise, params = setting.noise, setting.params
-    period = 0.1
     out = {"hit_s": np.full(runs, np.inf), "declared": np.zeros(runs, dtype=bool),
            "declared_distance_mm": np.full(runs, np.nan), "min_distance_mm": np.full(runs, np.nan)}
     q_start = torch.as_tensor(setup.start_q, dtype=dtype)[None]
@@ -170,7 +169,7 @@ def run_free_episodes(sigma_mm, runs, seed, setting, setup=None, config=None, ba
             q = torch.where(active[:, None], decision.q_setpoint, q)
             d_mm, obs = read(q)
             hit = torch.where(active & torch.isinf(hit) & (d_mm <= setup.radius_mm),
-                              torch.full_like(hit, step * period), hit)
+                              torch.full_like(hit, step * CONTROL_PERIOD_S), hit)
             min_d = torch.where(active, torch.minimum(min_d, d_mm), min_d)
         out["hit_s"][rows] = hit.numpy()
         out["declared"][rows] = declared.numpy()
@@ -183,16 +182,13 @@ def summarise(out, radius_mm, times_s=ANYTIME_S):
     """The anytime row of one cell: success by each probe time (with its 95 % Wilson interval),
     the median time to success, and true and false self-stops (the tip within ``radius_mm`` of
     the source when it declared, or not)."""
-    hit = out["hit_s"]
-    runs = len(hit)
-    by = {}
-    for limit in times_s:
-        k = int((hit <= limit + 1e-9).sum())
-        by["%g" % limit] = {"found": k, "rate": k / float(runs), "ci": list(wilson_interval(k, runs))}
-    found = hit[np.isfinite(hit)]
+    runs = len(out["hit_s"])
+    cell = anytime_of_hits(out["hit_s"], times_s)
+    by = {key: {"found": int(round(rate * runs)), "rate": rate, "ci": cell["success_by_s_ci"][key]}
+          for key, rate in cell["success_by_s"].items()}
     true_stop = out["declared"] & (out["declared_distance_mm"] <= radius_mm)
     return {"runs": runs, "success_by_s": by,
-            "median_time_to_success_s": float(np.median(found)) if len(found) else None,
+            "median_time_to_success_s": cell["median_time_to_success_s"],
             "selfstop_true": int(true_stop.sum()), "selfstop_false": int((out["declared"] & ~true_stop).sum()),
             "min_distance_mm_median": float(np.median(out["min_distance_mm"]))}
 
