@@ -40,7 +40,7 @@ from dvrk_radioguide.ros.crtk import StringStamped
 from dvrk_radioguide.ros.stack_episodes import hold_until_joined, wait_node
 from dvrk_radioguide.run.run_record import read_summary
 
-from rostest_helpers import Recorder, lockstep_report, wait_until
+from rostest_helpers import Recorder, end_process, lockstep_report, wait_until
 
 PKG = "dvrk_radioguide"
 PERIOD = 0.1  # the node's control period (~rate 10 Hz)
@@ -176,9 +176,7 @@ class TestFaultInjection(unittest.TestCase):
             wait_node(proc, "/hl_%s" % name, 120.0)
             self.assertIsNotNone(proc.poll(), "%s: the node did not exit within 120 s of the fault" % name)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            end_process(proc)
         final = status.wait_for(lambda m: status_of(m).get("record"), 10.0)
         self.assertIsNotNone(final, "%s: no final status with the record folder" % name)
         folder = status_of(final)["record"]

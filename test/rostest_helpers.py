@@ -5,6 +5,8 @@ The waits poll through ``lockstep.wait``: on the wall clock that is a sleep, on 
 lockstep sees what it waits for in the turn it arrives.
 """
 import json
+import os
+import signal
 import threading
 import time
 
@@ -59,6 +61,66 @@ class Recorder(object):
                 return False
             lockstep.wait(None, 0.01)
         return True
+
+
+def catches_sigusr1(pid):
+    """Whether process ``pid`` has a handler for SIGUSR1 (Linux: /proc/<pid>/status, SigCgt)."""
+    try:
+        with open("/proc/%d/status" % pid) as f:
+            caught = next(int(line.split()[1], 16) for line in f if line.startswith("SigCgt:"))
+    except (OSError, StopIteration, ValueError):
+        return False
+    return bool(caught & (1 << (signal.SIGUSR1 - 1)))
+
+
+def dump_all_stacks(wait_s=1.0):
+    """Ask every node of the graph for every thread's stack (SIGUSR1: ``ros.stack_dump``), each
+    into its own log (a test node's into the test's output), then wait ``wait_s`` for them to be
+    written: what a test that gave up on a node shows of where the graph hung. The pids come
+    from the nodes' own ``getPid`` (the ROS slave API); every node of a rostest runs here."""
+    import faulthandler
+    import rosgraph
+    try:
+        from xmlrpc.client import ServerProxy
+    except ImportError:  # Python 2
+        from xmlrpclib import ServerProxy
+
+    me = rospy.get_name()
+    try:
+        master = rosgraph.Master(me)
+        state = master.getSystemState()
+        nodes = sorted({n for group in state for _, names in group for n in names})
+    except Exception as exc:  # noqa: BLE001 - a diagnostic must never fail the test's own report
+        print("dump_all_stacks: no node list from the master: %s" % exc)
+        return
+    asked = []
+    for node in nodes:
+        try:
+            pid = ServerProxy(master.lookupNode(node)).getPid(me)[2]
+            if pid == os.getpid():
+                faulthandler.dump_traceback(all_threads=True)
+            elif catches_sigusr1(pid):
+                os.kill(pid, signal.SIGUSR1)
+            else:  # SIGUSR1 would end it (rosout, a node without the handler)
+                asked.append("%s (%d: no handler, not asked)" % (node, pid))
+                continue
+            asked.append("%s (%d)" % (node, pid))
+        except Exception as exc:  # noqa: BLE001 - a node that does not answer is itself the news
+            asked.append("%s (no stack: %s)" % (node, exc))
+    print("dump_all_stacks: asked %s; each node's stacks are in its log (run %s)" % (
+        ", ".join(asked), rospy.get_param("/run_id", "?")))
+    time.sleep(wait_s)
+
+
+def end_process(proc):
+    """Kill a node process that is still running, after asking every node for its stacks
+    (``dump_all_stacks``): a node the test had to give up on hung somewhere."""
+    if proc.poll() is not None:
+        return
+    dump_all_stacks()
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait()
 
 
 def wait_until(predicate, timeout, step=0.01):

@@ -45,7 +45,7 @@ from dvrk_radioguide.ros.stack_episodes import hold_until_joined, wait_node
 from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps
 from dvrk_radioguide.run.run_record import read_steps, read_summary
 
-from rostest_helpers import Recorder, lockstep_report, wait_until
+from rostest_helpers import Recorder, end_process, lockstep_report, wait_until
 
 PKG = "dvrk_radioguide"
 CONSOLE = "LARGE_NEEDLE_DRIVER:420006"
@@ -91,9 +91,7 @@ class TestInstrumentAndProbe(unittest.TestCase):
                             "%s: the node never joined the lockstep (see %s.log)" % (name, name))
             code = wait_node(proc, "/hl_%s" % name, 300.0)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            end_process(proc)
         final = status.wait_for(lambda m: status_of(m).get("record"), 10.0)
         self.assertIsNotNone(final, "%s: no final status with the record folder (see %s.log)" % (name, name))
         folder = status_of(final)["record"]

@@ -39,7 +39,7 @@ from std_msgs.msg import String
 from dvrk_radioguide.ros.arm_client import ArmClient
 from dvrk_radioguide.run.run_record import read_steps, read_summary
 
-from rostest_helpers import Recorder, wait_until
+from rostest_helpers import Recorder, end_process, wait_until
 
 PKG = "dvrk_radioguide"
 STEPS = 60
@@ -75,9 +75,7 @@ class TestLoad1kHz(unittest.TestCase):
                 time.sleep(0.05)
             js_rate, cp_rate = rate_hz(js, js_start), rate_hz(cp, cp_start)
         finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            end_process(proc)
         final = status.wait_for(lambda m: json.loads(m.data).get("record"), 10.0)
         self.assertIsNotNone(final)
         folder = json.loads(final.data)["record"]

@@ -179,3 +179,54 @@ def test_grid_after_keeps_loops_on_absolute_time():
     assert lockstep.grid_after(100004 * MS, 10 * MS) == 100010 * MS
     assert lockstep.grid_after(100010 * MS, 10 * MS) == 100020 * MS
     assert lockstep.to_ns(100.01) == 100010 * MS
+
+
+# -- the connection keys the counts travel under ---------------------------------------------------
+
+class _Sock(object):
+    """A connected TCP socket's two addresses."""
+
+    def __init__(self, mine, theirs):
+        self.mine, self.theirs = mine, theirs
+
+    def setsockopt(self, *args):
+        pass
+
+    def getsockname(self):
+        return self.mine
+
+    def getpeername(self):
+        return self.theirs
+
+
+class _Conn(object):
+    def __init__(self, sock):
+        self.socket = sock
+
+
+def test_both_ends_of_a_connection_get_the_same_key():
+    sub, pub = ("127.0.0.1", 40001), ("127.0.0.1", 35000)
+    key_pub, fresh_pub = lockstep._conn_key(_Conn(_Sock(pub, sub)), True)
+    key_sub, fresh_sub = lockstep._conn_key(_Conn(_Sock(sub, pub)), False)
+    assert key_pub == key_sub and fresh_pub and fresh_sub
+
+
+def test_a_subscriber_port_used_again_with_another_publisher_is_another_connection():
+    # The publisher still lists the connection the subscriber lost; the port goes to a new one.
+    sub = ("127.0.0.1", 40001)
+    stale, _ = lockstep._conn_key(_Conn(_Sock(("127.0.0.1", 35000), sub)), True)
+    new, _ = lockstep._conn_key(_Conn(_Sock(sub, ("127.0.0.1", 36000))), False)
+    assert stale != new
+
+
+def test_a_reconnected_subscriber_counts_anew_under_its_new_socket():
+    # rospy reconnects a broken subscriber connection with the same object and a new socket.
+    pub = ("127.0.0.1", 35000)
+    conn = _Conn(_Sock(("127.0.0.1", 40001), pub))
+    first, fresh = lockstep._conn_key(conn, False)
+    assert fresh and lockstep._conn_key(conn, False) == (first, False)  # cached while the socket lasts
+    conn.socket = _Sock(("127.0.0.1", 40002), pub)
+    second, fresh = lockstep._conn_key(conn, False)
+    assert fresh and second != first
+    assert lockstep._cached_key(conn) == second
+    assert lockstep._conn_key(_Conn(None), False) == (None, False)  # not connected: not counted

@@ -12,11 +12,13 @@ from ..run.calibration import CalibrationRun, read_calibration_params
 from ..run.localize_run import run_localization
 from . import lockstep
 from .localize_node import RosTransport, exit_after_run, startup_failed
+from .stack_dump import dump_stacks_on_sigusr1
 
 NAME = "calibrate_probe"
 
 
 def main():
+    dump_stacks_on_sigusr1()
     rospy.init_node(NAME)
     lockstep.join()  # before any topic; does nothing unless the bench runs a lockstep clock
     code = run_localization(rospy.get_param("~", {}), bool(rospy.get_param("/use_sim_time", False)),

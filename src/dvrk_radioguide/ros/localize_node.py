@@ -28,6 +28,7 @@ from ..run.localize_run import run_localization
 from ..run.transport import Arm, Reading, ReadingInbox, Transport
 from .arm_client import ArmClient
 from . import lockstep
+from .stack_dump import dump_stacks_on_sigusr1
 from .crtk import OperatingState
 from dvrk_radioguide.msg import ProbeReading
 
@@ -43,8 +44,10 @@ NODE_TOPICS = {
     "markers": (MarkerArray, 2, True),
     "dry_run/servo_jp": (JointState, 20, False),
 }
-#: Wall time (s) the node waits after its run before it exits, so that its last messages leave.
-FINAL_FLUSH_S = 0.5
+#: Wall time (s) the node waits at most after its run for its queued messages to leave, and the
+#: time it gives the last write after the queues are empty.
+FINAL_FLUSH_S = 5.0
+FINAL_WRITE_S = 0.2
 #: How a marker kind of ``run.markers`` is drawn.
 MARKER_TYPES = {marker_specs.ARROW: Marker.ARROW, marker_specs.LINE_LIST: Marker.LINE_LIST,
                 marker_specs.LINE_STRIP: Marker.LINE_STRIP, marker_specs.SPHERE_LIST: Marker.SPHERE_LIST,
@@ -314,6 +317,7 @@ def startup_failed(message):
 
 
 def main():
+    dump_stacks_on_sigusr1()
     rospy.init_node("hybrid_localize")
     lockstep.join()  # before any topic; does nothing unless the bench runs a lockstep clock
     code = run_localization(rospy.get_param("~", {}), bool(rospy.get_param("/use_sim_time", False)),
@@ -322,14 +326,38 @@ def main():
     exit_after_run(code, "hybrid_localize finished")
 
 
+def queued_messages():
+    """How many messages this process's publishers still hold in their connections' queues
+    (rospy's ``QueuedConnection``; a publisher without a queue holds none)."""
+    held = 0
+    for impl in list(rospy.topics.get_topic_manager().pubs.values()):
+        for conn in list(impl.connections or ()):
+            held += len(getattr(conn, "_queue", None) or ())
+    return held
+
+
+def wait_queues_sent(timeout_s, poll_s=0.01):
+    """Wait (wall clock) until no publisher of this process holds a queued message, at most
+    ``timeout_s``; True once none does."""
+    deadline = time.time() + timeout_s
+    while queued_messages():
+        if time.time() >= deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
 def exit_after_run(code, reason):
     """Shut the node down and exit with ``code`` once its last messages have left.
 
     The last ~status (the outcome and the record's folder) goes out on a queued publisher's
     thread: a process that exits at once can take it along unsent, and whoever watches the topic
     (a supervisor, a test) then never learns where the record is. The lockstep is left first
-    (the clock need not wait for this), then the publishers get a moment."""
+    (the clock need not wait for this); then the node waits until every queued connection has
+    handed its messages to the socket (a fixed pause is too short on a loaded machine), at most
+    ``FINAL_FLUSH_S``."""
     lockstep.leave()
-    time.sleep(FINAL_FLUSH_S)
+    wait_queues_sent(FINAL_FLUSH_S)
+    time.sleep(FINAL_WRITE_S)  # the queue thread's last write, taken off the queue, may be under way
     rospy.signal_shutdown(reason)
     raise SystemExit(code)

@@ -104,8 +104,9 @@ class Schedule(object):
         self.start_ns, self.step_ns = int(start_ns), int(step_ns)
         self.k, self.p, self.r = 0, 0, 0
         self.acks = {}        # name -> latest acknowledgement
-        # (connection, sender, receiver) -> sent - received accepted as lost (a full queue). A
-        # connection is "host:port" of its subscriber's end, which a later connection can reuse.
+        # (connection, sender, receiver) -> sent - received accepted as lost (a full queue, a
+        # connection one side lost and the other still lists). A connection is its two ends
+        # ("host:port>host:port", ``_conn_key``), which a later connection could reuse.
         self.forgiven = {}
         self.version = 0      # of the membership
         self.round_sent = 0   # messages sent between participants when the round began
@@ -404,7 +405,7 @@ class Participant(object):
     # -- what this process sends and receives -------------------------------------------------
     def _count_tx(self, key, peer, n, fresh=False):
         """Count ``n`` messages sent on connection ``key`` to ``peer``; ``fresh``: the first on a new
-        connection, whose count starts anew (a closed connection's "host:port" can come back)."""
+        connection, whose count starts anew (a closed connection's two ends can come back)."""
         with self._cv:
             entry = self._tx.get(key)
             if entry is None or fresh or entry[0] != peer:
@@ -621,42 +622,61 @@ _hooks = {"participant": None, "installed": False}
 _tls = threading.local()
 
 
+def _cached_key(c):
+    """The key ``_conn_key`` gave connection ``c`` for the socket it has now, or None."""
+    cached = getattr(c, "_lockstep_key", None)
+    if cached is None or cached[0] is not getattr(c, "socket", None):
+        return None
+    return cached[1]
+
+
 def _conn_key(c, publisher_side):
-    """The subscriber's end of a connection, "host:port": the same string on both sides."""
-    key = getattr(c, "_lockstep_key", None)
-    if key is None:
-        sock = getattr(c, "socket", None)
-        if sock is None:
-            return None
-        try:
-            # Small messages must not wait for Nagle's algorithm: the clock waits for each one.
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            addr = sock.getpeername() if publisher_side else sock.getsockname()
-        except (OSError, AttributeError):
-            return None
-        key = "%s:%d" % (addr[0], addr[1])
-        try:
-            c._lockstep_key = key
-        except AttributeError:
-            pass
-        _live["new_keys"] = _live.get("new_keys", 0) + 1
-    return key
+    """(key, fresh) of a connection: its two ends, "subscriber host:port>publisher host:port", the
+    same string on both sides; ``fresh`` the first time this socket is counted.
+
+    Both ends, because one end can come back in another connection while the other side still
+    lists the old one: a subscriber whose connection broke leaves its publisher holding that
+    connection until the publisher's next write fails (a latched topic may write again minutes
+    later), while the port is given to a new connection of the subscriber's. Keyed by the socket,
+    because rospy reconnects a broken subscriber connection with the same connection object and a
+    new socket (a new port): its counts start anew, as the publisher's side of it does."""
+    key = _cached_key(c)
+    if key is not None:
+        return key, False
+    sock = getattr(c, "socket", None)
+    if sock is None:
+        return None, False
+    try:
+        # Small messages must not wait for Nagle's algorithm: the clock waits for each one.
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        mine, theirs = sock.getsockname(), sock.getpeername()
+    except (OSError, AttributeError):
+        return None, False
+    sub, pub = (theirs, mine) if publisher_side else (mine, theirs)
+    key = "%s:%d>%s:%d" % (sub[0], sub[1], pub[0], pub[1])
+    try:
+        c._lockstep_key = (sock, key)
+    except AttributeError:
+        pass
+    _live["new_keys"] = _live.get("new_keys", 0) + 1
+    return key, True
 
 
 _OWN_PREFIX = "/lockstep/"   # the protocol's own topics are not counted
-_live = {"lists": None, "keys": (set(), set())}
+_live = {"lists": None, "held": None, "keys": (set(), set())}
 
 
 def _live_connections():
     """Keys of this process's open publisher and subscriber connections. Recomputed only when a
-    connection list changed (rospy replaces the list on every change) or a key was added."""
+    connection list changed (rospy replaces the list on every change) or a key was added. The
+    lists the keys came from are held, so that no later list can have the same id."""
 
     tm = topics.get_topic_manager()
-    ident = (tuple(id(impl.connections) for impl in list(tm.pubs.values())),
-             tuple(id(impl.connections) for impl in list(tm.subs.values())), _live.get("new_keys", 0))
+    lists = tuple(impl.connections for impls in (tm.pubs, tm.subs) for impl in list(impls.values()))
+    ident = (tuple(id(c) for c in lists), _live.get("new_keys", 0))
     if ident != _live["lists"]:
-        _live["lists"] = ident
-        _live["keys"] = tuple({getattr(c, "_lockstep_key", None) for impl in list(impls.values())
+        _live["lists"], _live["held"] = ident, lists
+        _live["keys"] = tuple({_cached_key(c) for impl in list(impls.values())
                                for c in list(impl.connections or ())} - {None} for impls in (tm.pubs, tm.subs))
     return _live["keys"]
 
@@ -682,8 +702,7 @@ def _install_hooks(participant):
             result = original_publish(self, message, connection_override)
             if result is not False:
                 for c in conns:
-                    fresh = getattr(c, "_lockstep_key", None) is None
-                    key = _conn_key(c, True)
+                    key, fresh = _conn_key(c, True)
                     if key is not None:
                         part._count_tx(key, getattr(c, "endpoint_id", None), 1, fresh)
         return result
@@ -696,8 +715,7 @@ def _install_hooks(participant):
             _tls.in_callback = False
         part = _hooks["participant"]
         if part is not None and msgs:
-            fresh = getattr(connection, "_lockstep_key", None) is None
-            key = _conn_key(connection, False)
+            key, fresh = _conn_key(connection, False)
             if key is not None:
                 part._count_rx(key, getattr(connection, "callerid_pub", None), len(msgs), fresh)
 

@@ -54,6 +54,7 @@ from ..robot.urdf_kdl import pose_matrix
 from . import lockstep
 from .arm_client import pose_to_matrix
 from .crtk import OperatingState, StringStamped
+from .stack_dump import dump_stacks_on_sigusr1
 
 
 #: What ``~fault/inject`` accepts: name -> what it does.
@@ -473,6 +474,7 @@ class MockPsmNode(object):
 
 
 def main():
+    dump_stacks_on_sigusr1()
     rospy.init_node("mock_psm")
     lockstep.join(lockstep.PHYSICS)  # before any topic: in lockstep its steps come first in a tick
     try:

@@ -28,6 +28,7 @@ from ..probe.probe_model import ProbeParams
 from ..probe.simulated_probe import SimulatedProbe
 from . import lockstep
 from .arm_client import pose_to_matrix
+from .stack_dump import dump_stacks_on_sigusr1
 from dvrk_radioguide.msg import ProbeReading
 
 READING_TOPIC = "/gamma_probe/reading"
@@ -159,6 +160,7 @@ class ProbeSimNode(object):
 
 
 def main():
+    dump_stacks_on_sigusr1()
     rospy.init_node("gamma_probe_sim")
     lockstep.join(lockstep.SENSORS)  # before any topic: in lockstep it reads the pose of this tick
     try:

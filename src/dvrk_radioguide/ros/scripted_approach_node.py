@@ -17,6 +17,7 @@ from ..probe.counting_noise import NoiseModel
 from ..robot.kinematics import IKError, PsmKinematics
 from .arm_client import ArmClient, StaleData
 from .probe_sim_node import READING_TOPIC, parse_target
+from .stack_dump import dump_stacks_on_sigusr1
 from dvrk_radioguide.msg import ProbeReading
 
 
@@ -100,6 +101,7 @@ class ScriptedApproach(object):
 
 
 def main():
+    dump_stacks_on_sigusr1()
     rospy.init_node("scripted_approach")
     try:
         node = ScriptedApproach()

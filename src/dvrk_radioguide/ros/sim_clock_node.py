@@ -38,6 +38,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from . import lockstep as ls
+from .stack_dump import dump_stacks_on_sigusr1
 
 
 class SimClock(object):
@@ -283,6 +284,7 @@ class LockstepClock(object):
 
 
 def main():
+    dump_stacks_on_sigusr1()
     rospy.init_node("sim_clock")
     lockstep = bool(rospy.get_param("~lockstep", False))
     try:
