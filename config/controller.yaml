@@ -212,3 +212,10 @@ bayes:
   max_stare_cycles: 20        # held 2 s at one view without confirming: take the other view
   stop_max_surprise: 3.0      # ... each reading within 3 sd of what the posterior predicted
   hold_tol_mm: 1.0
+  # travel_look_draws > 0: on the way to a goal (more than travel_look_min_mm off), the axis turns
+  # each cycle towards whichever of that many posterior draws a travel_look_s reading says most
+  # about (or the goal's axis, or stays as it is). Off: with 8 it found more sources at a 30 mm
+  # spread (0.94 against 0.91) and fewer at 50 and 70 mm (docs/results_poisson.md, "The tenth pass").
+  travel_look_draws: 0
+  travel_look_min_mm: 15.0
+  travel_look_s: 0.5

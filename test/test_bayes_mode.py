@@ -357,3 +357,48 @@ def test_the_anytime_figures_count_hits_by_probe_time():
     assert fig["success_by_s"] == {"30": 0.2, "60": 0.4, "120": 0.4, "300": 0.8}
     assert fig["median_time_to_success_s"] == pytest.approx(0.5 * (60.0 + 120.1))
     assert fig["t50_s"] == pytest.approx(120.1)
+
+
+def _tight_prior_beside_the_start(draws=8):
+    """A controller at the start pose whose prior is tight (3 mm) on a point 40 mm from the tip,
+    60 deg off its axis; the tip, the axis and that point (m)."""
+    setting = SETUP.noise_setting("poisson")
+    q0 = torch.as_tensor(SETUP.start_q, dtype=torch.float64).reshape(1, 6)
+    tip, axis = KIN.probe_tip_axis(q0)
+    side = torch.cross(axis, torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64), dim=-1)
+    side = side / side.norm()
+    point = tip + 0.04 * (math.cos(math.radians(60)) * axis + math.sin(math.radians(60)) * side)
+    cfg = config(bayes_prior={"point_base_m": [float(v) for v in point[0]], "point_sigma_mm": 3.0,
+                              "min_depth_mm": -1000.0}, bayes={"travel_look_draws": draws})
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise, config=cfg)
+    ctl.reset(observation(q0, float("nan")))
+    return ctl, q0, tip, axis, point
+
+
+def test_on_the_way_to_a_goal_the_probe_looks_where_a_reading_says_most():
+    """The posterior all on a point 60 deg off the axis, the goal's axis straight ahead: on the way
+    the axis turns a whole turn (turn_deg) towards the point, not towards the goal's axis."""
+    ctl, _, tip, axis, point = _tight_prior_beside_the_start()
+    look = ctl._travel_axis(torch.tensor([0]), tip, axis, axis.clone())
+    to_point = (point - tip) / (point - tip).norm()
+    turn = ctl.section["turn_deg"]
+    assert _angle_deg(look[0], axis[0]) == pytest.approx(turn, abs=0.5)
+    assert _angle_deg(look[0], to_point[0]) == pytest.approx(60.0 - turn, abs=1.0)
+
+
+@pytest.mark.parametrize("draws, far", [(8, True), (8, False), (0, True)])
+def test_the_goals_axis_is_taken_at_the_goal_or_with_the_look_on_the_way_off(draws, far):
+    """Within travel_look_min_mm of the goal, or with travel_look_draws 0, the step turns the
+    axis towards the goal's axis; farther, with the look on, towards where a reading says most."""
+    ctl, q0, tip, axis, point = _tight_prior_beside_the_start(draws)
+    ctl = ctl.inner  # the searcher itself (its own methods are patched below)
+    idx = torch.tensor([0])
+    offset = (ctl.section["travel_look_min_mm"] + (20.0 if far else -10.0)) * 1e-3
+    goal_tip, goal_axis = tip + offset * axis, axis.clone()
+    ctl.planner.plan = lambda *a: (goal_tip, goal_axis, torch.ones(1, dtype=torch.float64))
+    asked = []
+    step = ctl._step_towards
+    ctl._step_towards = lambda q, t, a, gt, ga, last=None: asked.append(ga.clone()) or step(q, t, a, gt, ga, last)
+    ctl._phase2(idx, q0, tip, axis)
+    looked_away = _angle_deg(asked[0][0], goal_axis[0]) > 1.0
+    assert looked_away == (far and draws > 0)

@@ -26,7 +26,11 @@ Each control cycle, for every arm:
    most ``step_mm`` and the axis turning at most ``turn_deg`` per cycle (both within the safety
    envelope's per-cycle limits, which are applied afterwards anyway, as for every mode), solved
    within the joint limits (a joint the step would push through its limit is held on it and the
-   others solved again).
+   others solved again). With ``travel_look_draws`` > 0 (off as shipped), while the tip is still
+   more than ``travel_look_min_mm`` from a planned goal the axis does not turn towards the goal's
+   axis but looks, one turn at a time, where a reading says most (that many posterior draws
+   scored by the planner's information bound): most of a search's readings are taken on the way.
+   It found sources sooner at a 30 mm spread and fewer at 50 and 70 mm (docs/results_poisson.md).
 
 ``hybrid_bayes`` runs the paper's Phase I first (``scanner.Scanner``, its rule: at least
 ``min_rounds`` rounds, more while the peak is on the grid's edge), every Phase I reading entering
@@ -108,6 +112,10 @@ BAYES_SCHEMA = {
     "max_stare_cycles": Field(int, 20, "held this long at one view without confirming: take the other", low=1,
                               high=100000),
     "hold_tol_mm": Field(float, 1.0, "the tip is at the goal within this (mm)", low=0.01, high=50.0),
+    "travel_look_draws": Field(int, 0, "while the tip travels to a goal, the axis looks at the best of this "
+                               "many posterior draws (0: at the goal's)", low=0, high=256),
+    "travel_look_min_mm": Field(float, 15.0, "... when the goal is farther than this (mm)", low=0.0, high=1000.0),
+    "travel_look_s": Field(float, 0.5, "... scored over this long a reading (s)", low=0.01, high=10.0),
 }
 
 
@@ -410,7 +418,34 @@ class BayesController(Controller):
         # the goal inside the safety box (the envelope would hold an arm pushing against its wall)
         goal_tip = self._into_box(goal_tip, idx, 1.0)
         self.goal_tip[idx], self.goal_axis[idx] = goal_tip, goal_axis
-        return self._step_towards(q, tip, axis, goal_tip, goal_axis, self.setpoint[idx])
+        look = goal_axis
+        if s["travel_look_draws"] > 0:
+            far = ~close & ((goal_tip - tip).norm(dim=-1) > 1e-3 * s["travel_look_min_mm"])
+            if _any(far):
+                f = torch.nonzero(far).flatten()
+                look = goal_axis.clone()
+                look[f] = self._travel_axis(idx[f], tip[f], axis[f], goal_axis[f])
+        return self._step_towards(q, tip, axis, goal_tip, look, self.setpoint[idx])
+
+    def _travel_axis(self, idx, tip, axis, goal_axis):
+        """The axis for the next cycle of arms idx on their way to a goal: of the axes one turn
+        (turn_deg) from the current one towards posterior draws, the goal's axis or none, the
+        one whose reading says most about the source (the way is walked anyway: look meanwhile)."""
+        s = self.section
+        draws = self.posterior.sample(s["travel_look_draws"], idx)
+        rel = 1e-3 * draws[..., :3] - tip[:, None]
+        u = torch.cat([rel / rel.norm(dim=-1, keepdim=True).clamp_min(1e-9), goal_axis[:, None]], 1)
+        k, c = u.shape[0], u.shape[1]
+        turned = _rotate_towards(axis[:, None].expand(k, c, 3).reshape(-1, 3), u.reshape(-1, 3),
+                                 math.radians(s["turn_deg"])).reshape(k, c, 3)
+        cand = torch.cat([turned, axis[:, None]], 1)
+        tips = tip[:, None].expand_as(cand)
+        info = self.planner.information(idx, 1e3 * tips, cand, s["travel_look_s"])
+        ok = self.planner.reach.ok(tips, cand)
+        ok[:, -2:] = True  # towards the goal's axis, or as it is: the move does that anyway
+        info = torch.nan_to_num(torch.where(ok, info, torch.full_like(info, -math.inf)), nan=-math.inf)
+        best = info.argmax(-1)
+        return cand[torch.arange(k, device=cand.device), best]
 
     def _leave_views(self, idx):
         """Arms idx are not at the estimate (any more): the next approach starts from view 0."""
