@@ -4,12 +4,15 @@ The waits poll through ``lockstep.wait``: on the wall clock that is a sleep, on 
 (``dvrk_radioguide/ros/lockstep.py``) the test node's next turn, so a test node that has joined the
 lockstep sees what it waits for in the turn it arrives.
 """
+import faulthandler
 import json
 import os
 import signal
 import threading
 import time
+from xmlrpc.client import ServerProxy
 
+import rosgraph
 import rospy
 from std_msgs.msg import String
 
@@ -74,17 +77,12 @@ def catches_sigusr1(pid):
 
 
 def dump_all_stacks(wait_s=1.0):
-    """Ask every node of the graph for every thread's stack (SIGUSR1: ``ros.stack_dump``), each
-    into its own log (a test node's into the test's output), then wait ``wait_s`` for them to be
-    written: what a test that gave up on a node shows of where the graph hung. The pids come
-    from the nodes' own ``getPid`` (the ROS slave API); every node of a rostest runs here."""
-    import faulthandler
-    import rosgraph
-    try:
-        from xmlrpc.client import ServerProxy
-    except ImportError:  # Python 2
-        from xmlrpclib import ServerProxy
-
+    """Ask every node of the graph for every thread's stack (SIGUSR1: ``ros.stack_dump``), then
+    wait ``wait_s`` for them to be written: what a test that gave up on a node shows of where the
+    graph hung. Each node writes to its stderr: a launched node's (``output="log"`` keeps only
+    stdout in its log file) and this test node's show in the rostest's output, a node the test
+    started in the log the test gave it. The pids come from the nodes' own ``getPid`` (the ROS
+    slave API); every node of a rostest runs on this machine."""
     me = rospy.get_name()
     try:
         master = rosgraph.Master(me)
@@ -107,8 +105,7 @@ def dump_all_stacks(wait_s=1.0):
             asked.append("%s (%d)" % (node, pid))
         except Exception as exc:  # noqa: BLE001 - a node that does not answer is itself the news
             asked.append("%s (no stack: %s)" % (node, exc))
-    print("dump_all_stacks: asked %s; each node's stacks are in its log (run %s)" % (
-        ", ".join(asked), rospy.get_param("/run_id", "?")))
+    print("dump_all_stacks: asked %s (run %s)" % (", ".join(asked), rospy.get_param("/run_id", "?")))
     time.sleep(wait_s)
 
 
