@@ -19,14 +19,15 @@ import math
 import numpy as np
 import torch
 
-from ..control.modes import make_controller
+from ..control.bayes_mode import BayesController
+from ..control.modes import MODES, make_controller
 from ..control.protocol import NOISE_NAMES
 from . import episodes as episodes_mod
 from .evaluation import _number, _prior_sigma, _seed, positive_int, run_episodes
 from .simulator import CONTROL_PERIOD_S
 
-#: modes with a posterior to trace
-TRACED_MODES = ("bayes", "hybrid_bayes")
+#: modes with a posterior to trace (the Bayesian searcher's)
+TRACED_MODES = tuple(sorted(name for name, cls in MODES.items() if issubclass(cls, BayesController)))
 COLUMNS = ("t_s", "tip_mm", "distance_mm", "angle_deg", "counts", "r95_mm", "mean_error_mm", "activity")
 
 
@@ -106,7 +107,7 @@ def trace_episode(sigma_mm, seed, episode, noise="poisson", activity_scale=1.0, 
     return {"mode": mode, "noise": noise, "activity_scale": float(activity_scale), "sigma_mm": float(sigma_mm),
             "seed": int(seed), "episode": int(episode), "runs": int(runs), "budget_s": float(budget_s),
             "dwell_s": float(setting.noise.dwell_s), "source_mm": [round(float(v), 1) for v in source],
-            "hit_s": round(float(result.hit_steps[episode]) * CONTROL_PERIOD_S, 1) if hit else None,
+            "hit_s": round(float(result.hit_steps[episode]) * result.control_period_s, 1) if hit else None,
             "declared": bool(result.declared[episode]),
             "rows": per_second(holder["rec"].cycles)}
 
