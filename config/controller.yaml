@@ -177,6 +177,11 @@ bayes_planner:
   tip_speed_mm_s: 120.0
   turn_speed_deg_s: 400.0
   travel_weight: 1.0      # share of the travel time counted as time without information
+  # detect_radius_mm > 0: while the 95 % radius is above it, a look is scored by how well it tells
+  # the source from the background (search theory's detection function) per second, not by its
+  # information. Off: with 120 mm it found sources sooner at a 30 mm spread (by 120 s 0.72 against
+  # 0.64) and fewer at 70 mm (79 against 91 of 128) (docs/results_poisson.md, "The eleventh pass").
+  detect_radius_mm: 0.0
   keep_bonus: 0.15
   max_wrist_deg: 70.0
   joint_margin_rad: 0.05

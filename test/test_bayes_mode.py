@@ -402,3 +402,46 @@ def test_the_goals_axis_is_taken_at_the_goal_or_with_the_look_on_the_way_off(dra
     ctl._phase2(idx, q0, tip, axis)
     looked_away = _angle_deg(asked[0][0], goal_axis[0]) > 1.0
     assert looked_away == (far and draws > 0)
+
+
+def test_a_look_is_worth_the_mass_it_can_tell_from_the_background():
+    """Detection (bayes_planner.detection): the posterior all on a point 40 mm from the tip; a look
+    straight at it sees that mass (all of it over a long enough dwell), a look away from it none,
+    and a longer dwell never sees less."""
+    ctl, _, tip, axis, point = _tight_prior_beside_the_start(0)
+    planner, idx = ctl.planner, torch.tensor([0])
+    to_point = (point - tip) / (point - tip).norm()
+    tips = 1e3 * tip[:, None].expand(1, 2, 3)
+    axes = torch.stack([to_point, -to_point], 1)
+    short = planner.detection(idx, tips, axes, 2.0)[0]
+    long = planner.detection(idx, tips, axes, 1e4)[0]
+    assert 0.0 < float(short[0]) < float(long[0]) <= 1.0
+    assert float(long[0]) == pytest.approx(1.0, abs=1e-3)
+    assert float(short[1]) == 0.0 and float(long[1]) == 0.0
+
+
+@pytest.mark.parametrize("limit_mm, r95_mm, by", [(120.0, [150.0, 50.0], ["detection", "information"]),
+                                                  (0.0, [150.0, 50.0], ["information", "information"]),
+                                                  (120.0, [130.0, 121.0], ["detection", "detection"])])
+def test_a_wide_posterior_is_searched_by_detection_a_narrower_one_by_information(limit_mm, r95_mm, by):
+    """bayes_planner.detect_radius_mm: per arm, looks are valued by detection while its 95 % radius
+    is above the limit, by the information bound once below it (0: always by information)."""
+    setting = SETUP.noise_setting("poisson")
+    cfg = config(bayes_planner={"detect_radius_mm": limit_mm})
+    ctl = make_controller("bayes", 2, KIN, setting.params, setting.noise, config=cfg)
+    q0 = torch.as_tensor(SETUP.start_q, dtype=torch.float64).reshape(1, 6).repeat(2, 1)
+    ctl.reset(observation(q0, [float("nan")] * 2))
+    planner, idx = ctl.planner, torch.tensor([0, 1])
+    planner.post.radius = lambda fraction=0.95, i=None: torch.tensor(r95_mm, dtype=torch.float64)[i]
+    tip, axis = KIN.probe_tip_axis(q0)
+    g = torch.Generator().manual_seed(3)
+    tips = 1e3 * tip[:, None] + 30.0 * torch.randn(2, 5, 3, generator=g, dtype=torch.float64)
+    axes = axis[:, None] + 0.5 * torch.randn(2, 5, 3, generator=g, dtype=torch.float64)
+    axes = axes / axes.norm(dim=-1, keepdim=True)
+    got = planner.look_value(idx, tips, axes, 2.0)
+    for arm, kind in enumerate(by):
+        want = getattr(planner, kind)(idx[arm:arm + 1], tips[arm:arm + 1], axes[arm:arm + 1], 2.0)[0]
+        assert torch.allclose(got[arm], want, rtol=1e-5, atol=1e-7), (arm, kind)
+    # the two values differ on these looks, so the check above tells them apart
+    assert not torch.allclose(planner.detection(idx, tips, axes, 2.0), planner.information(idx, tips, axes, 2.0))
+

@@ -24,6 +24,12 @@ with a huge rate do not inflate a pose's value beyond the entropy they stand for
 variance-based score would). D_B is (s_i - s_j)^2 / 2 in a one-dimensional coordinate s of the
 reading, so the particles are binned on s and the double sum costs O(P + bins^2).
 
+Optionally (``detect_radius_mm`` > 0, off as shipped) a wide posterior's looks are scored instead
+by detection: how well the horizon's readings tell the source from the background alone,
+sum_i w_i (1 - exp(-D_B(particle i ; background))) (one minus the Bhattacharyya coefficient,
+a lower bound on the total variation between the two readings' laws), which values a look by the mass it can find
+rather than by how finely it splits it (``detection``; docs/results_poisson.md, "The eleventh pass").
+
 Travel time: the tip's way at ``tip_speed_mm_s`` and the axis turn at ``turn_speed_deg_s``, in
 whole control cycles. Candidates the arm cannot take are left out by a cheap kinematic check:
 the wrist point (the tip less the wrist-to-tip length along the axis) must lie within the
@@ -59,6 +65,11 @@ BAYES_PLANNER_SCHEMA = {
     # Readings go on while the arm travels, so travel is not all lost time: it counts this much.
     "travel_weight": Field(float, 1.0, "share of the travel time that counts as time without information",
                            low=0.0, high=1.0),
+    # Search, then localise: while an arm's 95 % radius is above this, a look is scored by how
+    # likely it is to see the source (search theory's detection rate) rather than by its
+    # information; 0: always by its information.
+    "detect_radius_mm": Field(float, 0.0, "95 % radius above which looks are scored by detection per second "
+                              "(mm; 0: never)", low=0.0, high=10000.0),
     "keep_bonus": Field(float, 0.15, "the last goal's score counts this much more (against dithering)",
                         low=0.0, high=10.0),
     "max_wrist_deg": Field(float, 70.0, "a candidate axis at most this far from the shaft (deg)", low=1.0,
@@ -179,23 +190,60 @@ class BayesPlanner:
         sigma = float(self.post.prior_sigma[idx].max())
         return int(min(256, max(n, round(n * (sigma / ref) ** 2))))
 
-    def information(self, idx, tip_mm, axis, horizon_s):
-        """Lower bound (k, C) on the information of a horizon's readings at candidate poses
-        tip_mm (k, C, 3), axis (k, C, 3), over all particles of arms idx with their weights."""
+    def _coord(self, lam, horizon_s):
+        """The reading coordinate s of rates lam (see ``bhattacharyya_mi``) for a horizon."""
+        if self.poisson:
+            return torch.sqrt(lam * horizon_s)
+        n = max(1.0, horizon_s / self.dt)
+        a, r = math.sqrt(self.sigma_abs2), math.sqrt(self.sigma_rel2)
+        # int dlam / sqrt(a^2 + r^2 lam^2) = asinh(r lam / a) / r (lam / a when r = 0)
+        g = torch.asinh(r * lam / a) / r if r > 0 and a > 0 else (lam / a if a > 0 else torch.log(lam) / r)
+        return 0.5 * math.sqrt(n) * g
+
+    def _particles_at(self, idx, tip_mm, axis):
+        """Each particle's rate (k, C, P) at candidate poses and the weights (k, P)."""
         cd = self.post.compute_dtype
         theta = self.post.theta[idx].to(cd)
         w = self.post.weights(idx).to(cd)
         unit = self.post.unit.pairs(theta[..., :3], tip_mm.to(cd), axis.to(cd)).transpose(1, 2)  # (k, C, P)
-        lam = torch.exp(theta[..., 3])[:, None] * unit + self.post.background
-        if self.poisson:
-            coord = torch.sqrt(lam * horizon_s)
-        else:
-            n = max(1.0, horizon_s / self.dt)
-            a, r = math.sqrt(self.sigma_abs2), math.sqrt(self.sigma_rel2)
-            # int dlam / sqrt(a^2 + r^2 lam^2) = asinh(r lam / a) / r (lam / a when r = 0)
-            g = torch.asinh(r * lam / a) / r if r > 0 and a > 0 else (lam / a if a > 0 else torch.log(lam) / r)
-            coord = 0.5 * math.sqrt(n) * g
-        return bhattacharyya_mi(coord, w, self.cfg["mi_bins"]).to(self.post.dtype)
+        return torch.exp(theta[..., 3])[:, None] * unit + self.post.background, w
+
+    def information(self, idx, tip_mm, axis, horizon_s):
+        """Lower bound (k, C) on the information of a horizon's readings at candidate poses
+        tip_mm (k, C, 3), axis (k, C, 3), over all particles of arms idx with their weights."""
+        lam, w = self._particles_at(idx, tip_mm, axis)
+        return bhattacharyya_mi(self._coord(lam, horizon_s), w, self.cfg["mi_bins"]).to(self.post.dtype)
+
+    def detection(self, idx, tip_mm, axis, horizon_s):
+        """Detection (k, C): how well a horizon's readings at the candidate poses tell the source from
+        the background alone, sum_i w_i (1 - exp(-D_B(particle i ; background))) (one minus the
+        Bhattacharyya coefficient: a lower bound on the total variation between the two laws).
+
+        For Poisson counts D_B = horizon (sqrt(lam_i) - sqrt(b))^2 / 2 grows linearly with the dwell,
+        so this is the exponential detection function of search theory: for a stationary target,
+        spending effort where it raises the probability of detection most is uniformly optimal
+        when effort moves freely (Stone, Theory of Optimal Search); the arm's travel is what breaks
+        that here. It values a look by the mass it can find, not by how
+        finely it splits that mass, which the information bound also pays for."""
+        lam, w = self._particles_at(idx, tip_mm, axis)
+        bg = torch.full_like(lam[..., :1], self.post.background)
+        d = self._coord(lam, horizon_s) - self._coord(bg, horizon_s)
+        return (w[:, None] * -torch.expm1(-0.5 * d * d)).sum(-1).to(self.post.dtype)
+
+    def look_value(self, idx, tip_mm, axis, horizon_s):
+        """The planner's value (k, C) of a horizon's readings at candidate poses: detection while
+        an arm's 95 % radius exceeds ``detect_radius_mm``, information otherwise."""
+        limit = self.cfg["detect_radius_mm"]
+        if limit <= 0.0:
+            return self.information(idx, tip_mm, axis, horizon_s)
+        searching = self.post.radius(0.95, idx) > limit
+        if bool(searching.all()):
+            return self.detection(idx, tip_mm, axis, horizon_s)
+        value = self.information(idx, tip_mm, axis, horizon_s)
+        if bool(searching.any()):
+            s = torch.nonzero(searching).flatten()
+            value[s] = self.detection(idx[s], tip_mm[s], axis[s], horizon_s)
+        return value
 
     def candidates(self, tip, axis, targets, keep_tip, keep_axis):
         """Candidate tips (k, C, 3) m and axes (k, C, 3), last two: stay and keep the last goal.
@@ -238,7 +286,7 @@ class BayesPlanner:
         cfg = self.cfg
         targets = self.post.sample(self.draws(idx), idx)
         c_tip, c_axis = self.candidates(tip, axis, targets, keep_tip, keep_axis)
-        info = self.information(idx, 1e3 * c_tip, c_axis, cfg["horizon_s"])
+        info = self.look_value(idx, 1e3 * c_tip, c_axis, cfg["horizon_s"])
         move = (c_tip - tip[:, None]).norm(dim=-1) * 1e3 / cfg["tip_speed_mm_s"]
         turn = torch.acos((c_axis * axis[:, None]).sum(-1).clamp(-1.0, 1.0)) / math.radians(cfg["turn_speed_deg_s"])
         travel = torch.ceil(torch.maximum(move, turn) / self.dt - 1e-9) * self.dt
