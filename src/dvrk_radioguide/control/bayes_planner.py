@@ -26,9 +26,10 @@ reading, so the particles are binned on s and the double sum costs O(P + bins^2)
 
 Optionally (``detect_radius_mm`` > 0, off as shipped) a wide posterior's looks are scored instead
 by detection: how well the horizon's readings tell the source from the background alone,
-sum_i w_i (1 - exp(-D_B(particle i ; background))) (one minus the Bhattacharyya coefficient,
-a lower bound on the total variation between the two readings' laws), which values a look by the mass it can find
-rather than by how finely it splits it (``detection``; docs/results_poisson.md, "The eleventh pass").
+sum_i w_i (1 - exp(-D_B(particle i ; background))) (one minus the Bhattacharyya coefficient, a
+lower bound on the total variation between the two readings' laws). It values a look by the mass
+it can find rather than by how finely it splits that mass (``detection``; docs/results_poisson.md,
+"The eleventh pass").
 
 Travel time: the tip's way at ``tip_speed_mm_s`` and the axis turn at ``turn_speed_deg_s``, in
 whole control cycles. Candidates the arm cannot take are left out by a cheap kinematic check:
@@ -65,9 +66,9 @@ BAYES_PLANNER_SCHEMA = {
     # Readings go on while the arm travels, so travel is not all lost time: it counts this much.
     "travel_weight": Field(float, 1.0, "share of the travel time that counts as time without information",
                            low=0.0, high=1.0),
-    # Search, then localise: while an arm's 95 % radius is above this, a look is scored by how
-    # likely it is to see the source (search theory's detection rate) rather than by its
-    # information; 0: always by its information.
+    # Search, then localise: while an arm's 95 % radius is above this, a look is scored by how well
+    # it tells the source from the background (search theory's detection function) rather than by
+    # its information; 0: always by its information.
     "detect_radius_mm": Field(float, 0.0, "95 % radius above which looks are scored by detection per second "
                               "(mm; 0: never)", low=0.0, high=10000.0),
     "keep_bonus": Field(float, 0.15, "the last goal's score counts this much more (against dithering)",
@@ -223,8 +224,8 @@ class BayesPlanner:
         so this is the exponential detection function of search theory: for a stationary target,
         spending effort where it raises the probability of detection most is uniformly optimal
         when effort moves freely (Stone, Theory of Optimal Search); the arm's travel is what breaks
-        that here. It values a look by the mass it can find, not by how
-        finely it splits that mass, which the information bound also pays for."""
+        that here. It values a look by the mass it can find, not by how finely it splits that mass,
+        which the information bound also pays for."""
         lam, w = self._particles_at(idx, tip_mm, axis)
         bg = torch.full_like(lam[..., :1], self.post.background)
         d = self._coord(lam, horizon_s) - self._coord(bg, horizon_s)
