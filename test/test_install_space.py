@@ -7,6 +7,7 @@ the modules and the data folder resolve into the prefix, and ``run_demo.py`` run
 the simulated probe and the localisation node (scan mode, the demo's target) once on a master of its
 own, and the run localises the source.
 """
+import json
 import os
 import shutil
 import socket
@@ -96,10 +97,15 @@ def test_install_space_runs_the_mock_probe_and_node(tmp_path):
 
     records = tmp_path / "runs"
     master = "http://127.0.0.1:%d" % _free_port()
+    # On the lockstep clock (installed with the package too): on wall time a stream starved of CPU
+    # by the tests beside this one can stall long enough for the mock's wrist to fault on tracking
+    # error, and this test is about the install space, not about real time.
     demo = ("export ROS_IP=127.0.0.1 ROS_MASTER_URI=%s && rosrun dvrk_radioguide run_demo.py mode:=scan noise:=paper activity_scale:=1 "
-            "record_dir:=%s retract_mm:=0" % (master, records))
+            "record_dir:=%s retract_mm:=0 sim_time:=true lockstep:=true" % (master, records))
     code, text = _run(setup + demo, env, home, str(tmp_path / "demo.log"), 600)
     assert code == 0, "the run from the install space did not localise:\n" + text[-4000:]
     assert "source localised" in text
     runs = [d for d in os.listdir(str(records)) if os.path.isfile(str(records / d / "summary.json"))]
     assert len(runs) == 1
+    with open(str(records / runs[0] / "summary.json")) as f:
+        assert json.load(f)["use_sim_time"] is True  # the run was on the installed clock's time
