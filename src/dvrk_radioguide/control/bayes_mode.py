@@ -396,7 +396,7 @@ class BayesController(Controller):
         self.plan_age[idx] = torch.where(due, torch.zeros_like(age), age)
         if _any(due):
             d = torch.nonzero(due).flatten()
-            gt, ga, _ = self.planner.plan(idx[d], tip[d], axis[d], goal_tip[d], goal_axis[d])
+            gt, ga, _ = self.planner.plan(idx[d], tip[d], axis[d], goal_tip[d], goal_axis[d], r95[d])
             goal_tip[d], goal_axis[d] = gt, ga
         if _any(close):
             c = torch.nonzero(close).flatten()

@@ -231,13 +231,14 @@ class BayesPlanner:
         d = self._coord(lam, horizon_s) - self._coord(bg, horizon_s)
         return (w[:, None] * -torch.expm1(-0.5 * d * d)).sum(-1).to(self.post.dtype)
 
-    def look_value(self, idx, tip_mm, axis, horizon_s):
+    def look_value(self, idx, tip_mm, axis, horizon_s, r95=None):
         """The planner's value (k, C) of a horizon's readings at candidate poses: detection while
-        an arm's 95 % radius exceeds ``detect_radius_mm``, information otherwise."""
+        an arm's 95 % radius (``r95`` (k,) mm where the caller has it) exceeds
+        ``detect_radius_mm``, information otherwise."""
         limit = self.cfg["detect_radius_mm"]
         if limit <= 0.0:
             return self.information(idx, tip_mm, axis, horizon_s)
-        searching = self.post.radius(0.95, idx) > limit
+        searching = (self.post.radius(0.95, idx) if r95 is None else r95) > limit
         if bool(searching.all()):
             return self.detection(idx, tip_mm, axis, horizon_s)
         value = self.information(idx, tip_mm, axis, horizon_s)
@@ -282,12 +283,13 @@ class BayesPlanner:
         c_axis = torch.cat([c_axis] + [shaft[:, None]] * len(back) + [axis[:, None], keep_axis[:, None]], 1)
         return c_tip, c_axis
 
-    def plan(self, idx, tip, axis, keep_tip, keep_axis):
-        """Goal tip (k, 3) m, axis (k, 3) and its score for arms idx at tip, axis (k, 3)."""
+    def plan(self, idx, tip, axis, keep_tip, keep_axis, r95=None):
+        """Goal tip (k, 3) m, axis (k, 3) and its score for arms idx at tip, axis (k, 3); ``r95``
+        (k,): their posteriors' 95 % radii (mm), if the caller has them."""
         cfg = self.cfg
         targets = self.post.sample(self.draws(idx), idx)
         c_tip, c_axis = self.candidates(tip, axis, targets, keep_tip, keep_axis)
-        info = self.look_value(idx, 1e3 * c_tip, c_axis, cfg["horizon_s"])
+        info = self.look_value(idx, 1e3 * c_tip, c_axis, cfg["horizon_s"], r95)
         move = (c_tip - tip[:, None]).norm(dim=-1) * 1e3 / cfg["tip_speed_mm_s"]
         turn = torch.acos((c_axis * axis[:, None]).sum(-1).clamp(-1.0, 1.0)) / math.radians(cfg["turn_speed_deg_s"])
         travel = torch.ceil(torch.maximum(move, turn) / self.dt - 1e-9) * self.dt
