@@ -126,6 +126,11 @@ bayes_prior:
   angle_deg: 30.0
   azimuth_deg: 90.0
   sigma_mm: 70.0
+  # A scale mixture instead of one Gaussian: equal weights, sds sigma x each (of sigma_mm, or of
+  # point_sigma_mm below); a scale may repeat to weigh more. [0.43, 1.0, 1.0] (30 mm a third,
+  # 70 mm two thirds) met the 30 mm target and was within the noise of one Gaussian elsewhere
+  # (docs/results_poisson.md, "The twelfth pass"); one Gaussian until the whole table is measured.
+  sigma_scales: [1.0]
   min_depth_mm: 5.0
   # true: only sources the probe tip can be put on (the joint limits, the wrist straight or turned
   # up to 85 deg; no search touches a source elsewhere). Off: with it the searcher found no more

@@ -445,3 +445,13 @@ def test_a_wide_posterior_is_searched_by_detection_a_narrower_one_by_information
     # the two values differ on these looks, so the check above tells them apart
     assert not torch.allclose(planner.detection(idx, tips, axes, 2.0), planner.information(idx, tips, axes, 2.0))
 
+
+
+def test_the_prior_mixture_is_configured_and_an_empty_one_refused():
+    """``bayes_prior.sigma_scales`` reaches the posterior; [] is refused with the key's name."""
+    setting = SETUP.noise_setting("poisson")
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise,
+                          config=config(bayes_prior={"sigma_scales": [0.5, 1.0]}))
+    assert ctl.posterior.scales.tolist() == [0.5, 1.0]
+    with pytest.raises(ValueError, match="sigma_scales"):
+        make_controller("bayes", 1, KIN, setting.params, setting.noise, config=config(bayes_prior={"sigma_scales": []}))

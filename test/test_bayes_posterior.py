@@ -6,7 +6,8 @@ import pytest
 import torch
 from scipy import stats
 
-from dvrk_radioguide.control.bayes_posterior import BAYES_POSTERIOR_SCHEMA, DONE, EntryLikelihood, BayesPosterior, UnitRate
+from dvrk_radioguide.control.bayes_posterior import (BAYES_POSTERIOR_SCHEMA, DONE, EntryLikelihood, BayesPosterior,
+                                                     PosteriorError, UnitRate)
 from dvrk_radioguide.config import validate_section
 from dvrk_radioguide.probe.counting_noise import NoiseModel
 from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps
@@ -26,8 +27,8 @@ def cfg(**kw):
     return validate_section(kw, BAYES_POSTERIOR_SCHEMA, "test")
 
 
-def posterior(noise=POISSON, n=1, activity=(0.25, 4.0), seed=0, **kw):
-    return BayesPosterior(n, PARAMS, noise, cfg(**kw), activity, seed=seed)
+def posterior(noise=POISSON, n=1, activity=(0.25, 4.0), seed=0, sigma_scales=(1.0,), **kw):
+    return BayesPosterior(n, PARAMS, noise, cfg(**kw), activity, seed=seed, sigma_scales=sigma_scales)
 
 
 def start(post, mean_m, sigma_mm, plane_point_m=None, normal=(0.0, 0.0, -1.0), depth_mm=-1000.0):
@@ -159,13 +160,16 @@ def test_weights_are_the_exact_likelihood_of_every_reading_while_no_resampling_i
     assert torch.allclose(lw, ref, atol=1e-9)
 
 
-def _grid_posterior(tips, axes, cps_list, counts_list, mean_mm, sigma_mm, activity, noise, n=31, half=3.0):
-    """Brute force: the exact posterior on a grid of position x log-activity."""
+def _grid_posterior(tips, axes, cps_list, counts_list, mean_mm, sigma_mm, activity, noise, n=31, half=3.0,
+                    scales=(1.0,)):
+    """Brute force: the exact posterior on a grid of position x log-activity (the position prior
+    an equal-weight mixture of Gaussians of sds sigma x scales)."""
     ax = np.linspace(-half * sigma_mm, half * sigma_mm, n)
     gx, gy, gz = np.meshgrid(ax, ax, ax, indexing="ij")
     pos = np.stack([gx, gy, gz], -1).reshape(-1, 3) + np.asarray(mean_mm)
     u = np.linspace(math.log(activity[0]), math.log(activity[1]), 25)
-    logp = -0.5 * ((pos - mean_mm) ** 2).sum(-1) / sigma_mm ** 2
+    r2 = ((pos - mean_mm) ** 2).sum(-1)
+    logp = np.log(sum(np.exp(-0.5 * r2 / (c * sigma_mm) ** 2) / c ** 3 for c in scales))
     unit = UnitRate(PARAMS)
     ll = np.zeros((len(pos), len(u)))
     for tip, axis, cps, k in zip(tips, axes, cps_list, counts_list):
@@ -180,10 +184,12 @@ def _grid_posterior(tips, axes, cps_list, counts_list, mean_mm, sigma_mm, activi
     return pos, w.sum(1), mean, s_mean
 
 
-@pytest.mark.parametrize("noise, activity", [(POISSON, 8.0), (PAPER_BROAD, 1.0)])
-def test_particles_agree_with_a_brute_force_grid_posterior(noise, activity):
+@pytest.mark.parametrize("noise, activity, scales", [(POISSON, 8.0, (1.0,)), (PAPER_BROAD, 1.0, (1.0,)),
+                                                     (POISSON, 8.0, (0.5, 1.0, 1.5))])
+def test_particles_agree_with_a_brute_force_grid_posterior(noise, activity, scales):
     """A small case: a source 20-30 mm from a few probe poses, informative enough that the filter
-    has to resample and move (tempering, MH), not only weight."""
+    has to resample and move (tempering, MH), not only weight; with one Gaussian prior and with
+    a scale mixture (its grid spans 3 sd of the widest component)."""
     mean_mm = np.array([0.0, 0.0, -180.0])
     sigma = 6.0
     rng = np.random.default_rng(11)
@@ -202,9 +208,10 @@ def test_particles_agree_with_a_brute_force_grid_posterior(noise, activity):
     all_axes = [a for a in axes for _ in range(repeats)]
     lo, hi = 0.25 * activity, 4.0 * activity
     pos, w, grid_mean, grid_s = _grid_posterior(all_tips, all_axes, cps_list, counts_list, mean_mm, sigma,
-                                                (lo, hi), noise)
+                                                (lo, hi), noise, n=1 + int(round(30 * max(scales))),  # 0.2 sd apart
+                                                half=3.0 * max(scales), scales=scales)
     post = posterior(noise, activity=(lo, hi), particles=4000, mh_steps=4, mh_budget=10 ** 8, compute_dtype="float64",
-                     seed=2)
+                     seed=2, sigma_scales=scales)
     start(post, 1e-3 * mean_mm, sigma)
     for tip, axis, cps, k in zip(all_tips, all_axes, cps_list, counts_list):
         post.update(1e-3 * torch.as_tensor(tip).reshape(1, 3), torch.as_tensor(axis).reshape(1, 3), [cps],
@@ -284,6 +291,42 @@ def test_the_depth_rule_truncates_the_prior():
     pt = torch.tensor([[0.0, 0.0, -0.16]], dtype=torch.float64)
     share = float(((post.theta[0, :, :3] - 1e3 * pt).norm(dim=-1) <= 10.0).double().mean())
     assert share <= float(post.prior_mass_within(pt, 10.0)[0]) * 1.3 + 0.01
+
+
+def test_a_scale_mixture_prior_is_the_equal_mixture_of_its_gaussians():
+    """sigma_scales (0.5, 1, 2) at sigma 20 mm: the prior's draws fall within a radius as often as
+    the mixture of the three Gaussians says (the chi distribution with 3 dof per component), its
+    log density differs between two points as the mixture's does, its sd is the mixture's, the
+    depth rule's kept share is the components' mean, and the mass bound stays an upper bound."""
+    scales, sigma = (0.5, 1.0, 2.0), 20.0
+    post = posterior(particles=20000, seed=12, sigma_scales=scales)
+    start(post, [0.0, 0.0, -0.15], sigma)
+    r = (post.theta[0, :, :3] - torch.tensor([0.0, 0.0, -150.0], dtype=torch.float64)).norm(dim=-1).numpy()
+    for radius in (8.0, 15.0, 25.0, 45.0):
+        expected = np.mean([stats.chi.cdf(radius / (c * sigma), 3) for c in scales])
+        assert abs(float(np.mean(r <= radius)) - expected) < 0.015, (radius, np.mean(r <= radius), expected)
+    mix = lambda d: math.log(sum(math.exp(-0.5 * (d / (c * sigma)) ** 2) / c ** 3 for c in scales))  # noqa: E731
+    th = post.theta[:, :2].clone()
+    th[0, 0, :3] = torch.tensor([5.0, 0.0, -150.0])
+    th[0, 1, :3] = torch.tensor([0.0, 60.0, -150.0])
+    th[0, :, 3] = 0.0
+    lp = post.log_prior(th, torch.tensor([0]))[0]
+    assert float(lp[0] - lp[1]) == pytest.approx(mix(5.0) - mix(60.0), rel=1e-9)
+    assert float(post.prior_sd(torch.tensor([0]))[0]) == pytest.approx(sigma * math.sqrt(np.mean(np.square(scales))))
+    # a face 10 mm before the centre: each component keeps Phi(10 / sd) of its mass
+    start(post, [0.0, 0.0, -0.15], sigma, plane_point_m=[0.0, 0.0, -0.14], normal=(0.0, 0.0, -1.0), depth_mm=0.0)
+    expected = np.mean([stats.norm.cdf(10.0 / (c * sigma)) for c in scales])
+    assert float(post.kept[0]) == pytest.approx(expected, rel=1e-9)
+    pt = torch.tensor([[0.0, 0.0, -0.152]], dtype=torch.float64)
+    share = float(((post.theta[0, :, :3] - 1e3 * pt).norm(dim=-1) <= 6.0).double().mean())
+    assert share <= float(post.prior_mass_within(pt, 6.0)[0])
+
+
+def test_a_prior_without_components_is_refused():
+    with pytest.raises(PosteriorError, match="sigma_scales"):
+        posterior(sigma_scales=())
+    with pytest.raises(PosteriorError, match="sigma_scales"):
+        posterior(sigma_scales=(1.0, 0.0))
 
 
 def test_a_support_test_truncates_the_prior_and_its_mass_bound_stays_an_upper_bound():

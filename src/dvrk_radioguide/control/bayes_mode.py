@@ -63,6 +63,11 @@ BAYES_PRIOR_SCHEMA = {
     "azimuth_deg": Field(float, 90.0, "prior mean: azimuth about the start axis from the probe x axis (deg)",
                          low=-360.0, high=360.0),
     "sigma_mm": Field(float, 70.0, "prior sd of the position (mm)", low=0.1, high=1000.0),
+    # [1.0]: one Gaussian. Several: an equal-weight mixture of Gaussians about the same centre with
+    # sds sigma x each (sigma_mm, or point_sigma_mm for a pre-operative estimate): a prior that
+    # puts more mass near the centre and keeps heavier tails than one Gaussian.
+    "sigma_scales": Field(list, [1.0], "the position prior's components: sds as multiples of its sigma",
+                          low=0.01, high=100.0),
     "min_depth_mm": Field(float, 5.0, "sources at least this far in front of the start detector face (mm)",
                           low=-1000.0, high=1000.0),
     "point_base_m": Field(list, [], "a pre-operative estimate (x, y, z) in the PSM base frame (m); [] = none"),
@@ -126,6 +131,9 @@ def check_bayes_config(cfg):
                           % (prior["point_base_m"],))
     if not prior["activity_min"] < prior["activity_max"]:
         raise ConfigError("bayes_prior.activity_min must be < activity_max")
+    if not 1 <= len(prior["sigma_scales"]) <= 16:
+        raise ConfigError("bayes_prior.sigma_scales must hold 1 to 16 numbers (1.0: one Gaussian), got %r"
+                          % (prior["sigma_scales"],))
     return cfg
 
 
@@ -167,7 +175,8 @@ class BayesController(Controller):
         self.dwell = self.section["dwell_s"] or noise.dwell_s
         self.posterior = BayesPosterior(n, probe_params, noise, config["bayes_posterior"],
                                         (self.prior_cfg["activity_min"], self.prior_cfg["activity_max"]),
-                                        dt, dev, seed=self.section["seed"])
+                                        dt, dev, seed=self.section["seed"],
+                                        sigma_scales=self.prior_cfg["sigma_scales"])
         self._box_cfg = safety if isinstance(safety, dict) else load_safety_config(safety)
         self.planner = BayesPlanner(kinematics, self.posterior, noise, config["bayes_planner"], box=self._in_box)
         if self.prior_cfg["within_reach"]:

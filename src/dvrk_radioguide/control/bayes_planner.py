@@ -188,7 +188,7 @@ class BayesPlanner:
         n, ref = self.cfg["targets"], self.cfg["targets_sigma_mm"]
         if ref <= 0.0:
             return n
-        sigma = float(self.post.prior_sigma[idx].max())
+        sigma = float(self.post.prior_sd(idx).max())
         return int(min(256, max(n, round(n * (sigma / ref) ** 2))))
 
     def _coord(self, lam, horizon_s):

@@ -21,7 +21,9 @@ stop rule for both noise models.
 
 The filter (a sequential Monte Carlo sampler with adaptive tempering):
 
-- prior: an isotropic Gaussian in position (config ``bayes_prior``), truncated to sources at least
+- prior: an isotropic Gaussian in position (config ``bayes_prior``), or an equal-weight mixture of
+  such Gaussians about one centre whose sds are sigma times ``sigma_scales`` (a scale mixture:
+  more mass near the centre and heavier tails than one Gaussian), truncated to sources at least
   ``min_depth_mm`` in front of the start detector face (the episodes' rule: behind it no reading
   can see the source) and, where the owner gives a ``support`` test, to the points it accepts
   (the controller's: where the probe tip can be put), times a log-uniform activity on
@@ -197,13 +199,19 @@ class BayesPosterior:
     """
 
     def __init__(self, n, params, noise, cfg, activity_range, dtype=torch.float64, device="cpu", seed=0,
-                 support=None):
+                 support=None, sigma_scales=(1.0,)):
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise PosteriorError("n must be an integer >= 1, got %r" % (n,))
         lo, hi = float(activity_range[0]), float(activity_range[1])
         if not (0.0 < lo < hi and math.isfinite(hi)):
             raise PosteriorError("activity range must be 0 < min < max, got %r" % (activity_range,))
+        scales = [float(v) for v in sigma_scales]
+        if not scales or not all(0.0 < v < math.inf for v in scales):
+            raise PosteriorError("sigma_scales must be one or more positive numbers, got %r" % (sigma_scales,))
         self.n, self.cfg = n, dict(cfg)
+        # the prior's components: sds sigma x scales, equal weights
+        self.scales = torch.tensor(scales, dtype=dtype, device=torch.device(device))
+        self.log_mix = -math.log(len(scales))
         self.P = int(self.cfg["particles"])
         self.dtype, self.device = dtype, torch.device(device)
         self.unit = UnitRate(params)
@@ -267,11 +275,40 @@ class BayesPosterior:
     def _randn(self, *shape):
         return torch.randn(shape, generator=self.gen, dtype=self.dtype, device=self.device)
 
+    def _sigmas(self, idx):
+        """The prior components' sds (k, J) mm of arms idx."""
+        return self.prior_sigma[idx][:, None] * self.scales
+
+    def prior_sd(self, idx):
+        """The position prior's sd per axis (k,) mm, untruncated (of the mixture, if one)."""
+        return self.prior_sigma[idx] * torch.sqrt((self.scales * self.scales).mean())
+
+    def _gauss_log_density(self, p, idx):
+        """log density (k, m) of the untruncated position prior at p (k, m, 3) mm."""
+        sig = self._sigmas(idx)[:, None]                                  # (k, 1, J)
+        r2 = ((p - self.prior_mean[idx][:, None]) ** 2).sum(-1)[..., None]
+        return torch.logsumexp(self.log_mix - 0.5 * r2 / (sig * sig) - 3.0 * torch.log(sig), -1) \
+            - 1.5 * math.log(2.0 * math.pi)
+
+    def prior_position_draws(self, idx, m, generator=None):
+        """m draws (k, m, 3) mm of the untruncated position prior of arms idx (from ``generator``,
+        default the posterior's own)."""
+        k, gen = idx.shape[0], self.gen if generator is None else generator
+        opts = dict(generator=gen, dtype=self.dtype, device=self.device)
+        if self.scales.numel() == 1:
+            return self.prior_mean[idx][:, None] + self.prior_sigma[idx][:, None, None] * torch.randn(k, m, 3, **opts)
+        j = (torch.rand(k, m, **opts) * self.scales.numel()).long().clamp_max(self.scales.numel() - 1)
+        sig = torch.gather(self._sigmas(idx), 1, j)
+        return self.prior_mean[idx][:, None] + sig[..., None] * torch.randn(k, m, 3, **opts)
+
     def log_prior(self, theta, idx):
         """Log prior density (up to a constant) of theta (k, P, 4) for arms idx (k,)."""
         p, u = theta[..., :3], theta[..., 3]
-        mean, sig = self.prior_mean[idx][:, None], self.prior_sigma[idx][:, None]
-        lp = -0.5 * ((p - mean) ** 2).sum(-1) / (sig * sig)
+        if self.scales.numel() == 1:
+            mean, sig = self.prior_mean[idx][:, None], self.prior_sigma[idx][:, None]
+            lp = -0.5 * ((p - mean) ** 2).sum(-1) / (sig * sig)
+        else:
+            lp = self._gauss_log_density(p, idx)
         depth = ((p - self.plane_point[idx][:, None]) * self.plane_normal[idx][:, None]).sum(-1)
         ok = (depth >= self.min_depth[idx][:, None]) & (u >= self.u_lo) & (u <= self.u_hi)
         if self.support is not None:
@@ -282,12 +319,12 @@ class BayesPosterior:
         """A lower bound (k,) on the share of the prior's Gaussian its truncations keep: the
         half-space's share exactly, times the support's share of the half-space by Monte Carlo
         less three standard errors (so ``prior_mass_within`` stays an upper bound)."""
-        sl_mean, sig = self.prior_mean[idx], self.prior_sigma[idx]
+        sl_mean, sig = self.prior_mean[idx], self._sigmas(idx)
         depth_mean = ((sl_mean - self.plane_point[idx]) * self.plane_normal[idx]).sum(-1) - self.min_depth[idx]
-        half = 0.5 * torch.special.erfc(-depth_mean / (sig * math.sqrt(2.0)))
+        half = (0.5 * torch.special.erfc(-depth_mean[:, None] / (sig * math.sqrt(2.0)))).mean(-1)
         if self.support is None:
             return half
-        p = sl_mean[:, None] + sig[:, None, None] * self._randn(idx.shape[0], draws, 3)
+        p = self.prior_position_draws(idx, draws)
         depth = ((p - self.plane_point[idx][:, None]) * self.plane_normal[idx][:, None]).sum(-1)
         front = depth >= self.min_depth[idx][:, None]
         inside = front & self.support(p, idx)
@@ -303,7 +340,7 @@ class BayesPosterior:
         for _ in range(200):
             if not bool(need.any()):
                 break
-            cand = torch.cat([self.prior_mean[idx][:, None] + self.prior_sigma[idx][:, None, None] * self._randn(k, P, 3),
+            cand = torch.cat([self.prior_position_draws(idx, P),
                               self.u_lo + (self.u_hi - self.u_lo) * self._rand(k, P, 1)], -1)
             ok = torch.isfinite(self.log_prior(cand, idx)) & need
             out = torch.where(ok[..., None], cand, out)
@@ -669,7 +706,7 @@ class BayesPosterior:
         e2 = torch.cross(ax, e1, dim=-1)
         cone = tip + d[..., None] * (c[..., None] * ax + sn[..., None] * (torch.cos(phi)[..., None] * e1
                                                                           + torch.sin(phi)[..., None] * e2))
-        gauss = self.prior_mean[idx][:, None] + self.prior_sigma[idx][:, None, None] * self._randn(k, m, 3)
+        gauss = self.prior_position_draws(idx, m)
         defensive = self._rand(k, m) < self.cfg["birth_defensive"]
         return torch.where(defensive[..., None], gauss, cone)
 
@@ -685,9 +722,12 @@ class BayesPosterior:
         inside = (d >= lo) & (d <= hi) & (cosang >= cos_g) & valid[:, None]
         dens = torch.where(inside, 1.0 / ((hi - lo) * omega * d.clamp_min(1e-12) ** 2), torch.zeros_like(d))
         cone = dens.sum(-1) / valid.sum(-1).clamp_min(1)[:, None].to(self.dtype)
-        sig = self.prior_sigma[idx][:, None]
-        gauss = torch.exp(-0.5 * ((p - self.prior_mean[idx][:, None]) ** 2).sum(-1) / (sig * sig)) \
-            / ((2.0 * math.pi) ** 1.5 * sig ** 3)
+        if self.scales.numel() == 1:
+            sig = self.prior_sigma[idx][:, None]
+            gauss = torch.exp(-0.5 * ((p - self.prior_mean[idx][:, None]) ** 2).sum(-1) / (sig * sig)) \
+                / ((2.0 * math.pi) ** 1.5 * sig ** 3)
+        else:
+            gauss = torch.exp(self._gauss_log_density(p, idx))
         f = self.cfg["birth_defensive"]
         return torch.log(f * gauss + (1.0 - f) * cone)
 
@@ -756,10 +796,10 @@ class BayesPosterior:
         """An upper bound (k,) on the prior's mass within ``radius_mm`` of ``point_m`` (k, 3): the
         ball's volume times the untruncated Gaussian's largest density in it, over a lower bound
         on the truncations' share of the Gaussian (``_kept_share``, at reset)."""
-        sl = slice(None) if idx is None else idx
+        sl = self._rows if idx is None else idx
         pt = 1e3 * torch.as_tensor(point_m, dtype=self.dtype, device=self.device)
-        mean, sig = self.prior_mean[sl], self.prior_sigma[sl]
-        closest = ((pt - mean).norm(dim=-1) - radius_mm).clamp_min(0.0)
-        dens = torch.exp(-0.5 * (closest / sig) ** 2) / ((2.0 * math.pi) ** 1.5 * sig ** 3)
+        mean, sig = self.prior_mean[sl], self._sigmas(sl)
+        closest = ((pt - mean).norm(dim=-1) - radius_mm).clamp_min(0.0)[:, None]
+        dens = (torch.exp(-0.5 * (closest / sig) ** 2) / ((2.0 * math.pi) ** 1.5 * sig ** 3)).mean(-1)
         vol = 4.0 / 3.0 * math.pi * radius_mm ** 3
         return (vol * dens / self.kept[sl].clamp_min(1e-12)).clamp_max(1.0)

@@ -1,6 +1,6 @@
 """The particle posterior against brute force, for one arm: importance sampling from the prior.
 
-Fresh draws from the prior (``BayesPosterior``'s truncated Gaussian position and log-uniform
+Fresh draws from the prior (``BayesPosterior``'s truncated Gaussian, or scale mixture, position and log-uniform
 activity), each weighted by the exact likelihood of the arm's whole history, stand for the
 exact posterior up to Monte Carlo error (their effective sample size says how well). Where the
 particles and these draws disagree about the mass near a point, the filter has lost (or
@@ -22,8 +22,7 @@ def importance_draws(post, arm, draws=65536, chunk=8192, seed=0):
     thetas, logliks, insides = [], [], []
     for start in range(0, int(draws), int(chunk)):
         m = min(int(chunk), int(draws) - start)
-        p = post.prior_mean[idx][:, None] + post.prior_sigma[idx][:, None, None] * torch.randn(
-            1, m, 3, generator=gen, dtype=post.dtype, device=post.device)
+        p = post.prior_position_draws(idx, m, generator=gen)
         u = post.u_lo + (post.u_hi - post.u_lo) * torch.rand(1, m, 1, generator=gen, dtype=post.dtype,
                                                               device=post.device)
         theta = torch.cat([p, u], -1)
