@@ -10,7 +10,6 @@ that same tick (the phases order each tick); a participant that holds the clock 
 ``~participant_timeout`` is dropped with a reason, and one whose process is killed too, and time
 runs on after each.
 """
-import json
 import os
 import signal
 import subprocess

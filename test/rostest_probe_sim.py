@@ -21,7 +21,7 @@ from dvrk_radioguide.probe.probe_model import ProbeParams, expected_cps
 from dvrk_radioguide.ros.arm_client import ArmClient
 from dvrk_radioguide.ros.probe_sim_node import GROUND_TRUTH_TOPIC, READING_TOPIC
 
-from rostest_helpers import Recorder, wait_until
+from rostest_helpers import Recorder
 
 PKG = "dvrk_radioguide"
 TARGET_PARAM = "/gamma_probe_sim/target"
