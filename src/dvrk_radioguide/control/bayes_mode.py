@@ -65,7 +65,7 @@ BAYES_PRIOR_SCHEMA = {
     "sigma_mm": Field(float, 70.0, "prior sd of the position (mm)", low=0.1, high=1000.0),
     # [1.0]: one Gaussian. Several: an equal-weight mixture of Gaussians about the same centre with
     # sds sigma x each (sigma_mm, or point_sigma_mm for a pre-operative estimate): a prior that
-    # puts more mass near the centre and keeps heavier tails than one Gaussian.
+    # puts more mass near the centre and has heavier tails than one Gaussian of the same sd.
     "sigma_scales": Field(list, [1.0], "the position prior's components: sds as multiples of its sigma",
                           low=0.01, high=100.0),
     "min_depth_mm": Field(float, 5.0, "sources at least this far in front of the start detector face (mm)",

@@ -23,7 +23,7 @@ The filter (a sequential Monte Carlo sampler with adaptive tempering):
 
 - prior: an isotropic Gaussian in position (config ``bayes_prior``), or an equal-weight mixture of
   such Gaussians about one centre whose sds are sigma times ``sigma_scales`` (a scale mixture:
-  more mass near the centre and heavier tails than one Gaussian), truncated to sources at least
+  more mass near the centre and heavier tails than one Gaussian of the same sd), truncated to sources at least
   ``min_depth_mm`` in front of the start detector face (the episodes' rule: behind it no reading
   can see the source) and, where the owner gives a ``support`` test, to the points it accepts
   (the controller's: where the probe tip can be put), times a log-uniform activity on
@@ -316,9 +316,9 @@ class BayesPosterior:
         return torch.where(ok, lp, torch.full_like(lp, -math.inf))
 
     def _kept_share(self, idx, draws=4096):
-        """A lower bound (k,) on the share of the prior's Gaussian its truncations keep: the
-        half-space's share exactly, times the support's share of the half-space by Monte Carlo
-        less three standard errors (so ``prior_mass_within`` stays an upper bound)."""
+        """A lower bound (k,) on the share of the prior's Gaussian (or mixture) its truncations
+        keep: the half-space's share exactly, times the support's share of the half-space by
+        Monte Carlo less three standard errors (so ``prior_mass_within`` stays an upper bound)."""
         sl_mean, sig = self.prior_mean[idx], self._sigmas(idx)
         depth_mean = ((sl_mean - self.plane_point[idx]) * self.plane_normal[idx]).sum(-1) - self.min_depth[idx]
         half = (0.5 * torch.special.erfc(-depth_mean[:, None] / (sig * math.sqrt(2.0)))).mean(-1)
@@ -794,8 +794,9 @@ class BayesPosterior:
 
     def prior_mass_within(self, point_m, radius_mm, idx=None):
         """An upper bound (k,) on the prior's mass within ``radius_mm`` of ``point_m`` (k, 3): the
-        ball's volume times the untruncated Gaussian's largest density in it, over a lower bound
-        on the truncations' share of the Gaussian (``_kept_share``, at reset)."""
+        ball's volume times the untruncated Gaussian's largest density in it (a mixture's: the
+        mean of its components'), over a lower bound on the truncations' share of the prior
+        (``_kept_share``, at reset)."""
         sl = self._rows if idx is None else idx
         pt = 1e3 * torch.as_tensor(point_m, dtype=self.dtype, device=self.device)
         mean, sig = self.prior_mean[sl], self._sigmas(sl)

@@ -1,7 +1,7 @@
 """The particle posterior against brute force, for one arm: importance sampling from the prior.
 
-Fresh draws from the prior (``BayesPosterior``'s truncated Gaussian, or scale mixture, position and log-uniform
-activity), each weighted by the exact likelihood of the arm's whole history, stand for the
+Fresh draws from the prior (``BayesPosterior``'s truncated Gaussian, or scale mixture, position
+and log-uniform activity), each weighted by the exact likelihood of the arm's whole history, stand for the
 exact posterior up to Monte Carlo error (their effective sample size says how well). Where the
 particles and these draws disagree about the mass near a point, the filter has lost (or
 invented) that part of the posterior; where they agree, what the filter holds is what the
