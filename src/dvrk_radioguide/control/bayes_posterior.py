@@ -304,6 +304,8 @@ class BayesPosterior:
     def log_prior(self, theta, idx):
         """Log prior density (up to a constant) of theta (k, P, 4) for arms idx (k,)."""
         p, u = theta[..., :3], theta[..., 3]
+        # one Gaussian keeps its own arithmetic (no log-sum-exp): the same MH decisions, bit for
+        # bit, as before the mixture existed, and fewer operations per particle
         if self.scales.numel() == 1:
             mean, sig = self.prior_mean[idx][:, None], self.prior_sigma[idx][:, None]
             lp = -0.5 * ((p - mean) ** 2).sum(-1) / (sig * sig)
@@ -722,7 +724,7 @@ class BayesPosterior:
         inside = (d >= lo) & (d <= hi) & (cosang >= cos_g) & valid[:, None]
         dens = torch.where(inside, 1.0 / ((hi - lo) * omega * d.clamp_min(1e-12) ** 2), torch.zeros_like(d))
         cone = dens.sum(-1) / valid.sum(-1).clamp_min(1)[:, None].to(self.dtype)
-        if self.scales.numel() == 1:
+        if self.scales.numel() == 1:  # as in log_prior: one Gaussian's own arithmetic
             sig = self.prior_sigma[idx][:, None]
             gauss = torch.exp(-0.5 * ((p - self.prior_mean[idx][:, None]) ** 2).sum(-1) / (sig * sig)) \
                 / ((2.0 * math.pi) ** 1.5 * sig ** 3)
