@@ -307,6 +307,31 @@ def test_evaluate_script_end_to_end(tmp_path):
     assert len(lines) == 9 and all(",cap," in l or ",done," in l for l in lines[1:])
 
 
+def test_a_bayes_row_states_its_priors_shape(setup):
+    """A Bayesian row records the prior's sigma and its mixture's scales, and the table's set-up
+    line says which it was: the node's mixture from config/controller.yaml, or one Gaussian of
+    the cell's spread when the prior is matched to it (the targets' own law)."""
+    from dvrk_radioguide.sim.evaluation import describe_setup
+    node = controller_config(None)["bayes_prior"]
+    rows = {}
+    # the node's prior on a cell as wide as its sigma (70 mm): still not the cell's spread
+    for prior, sigma in ((None, node["sigma_mm"]), ("spread", 30.0)):
+        rows[prior], _ = evaluation_row("bayes", prior, sigma, setup)
+    assert rows[None]["prior_sigma_mm"] == node["sigma_mm"]
+    assert rows[None]["prior_sigma_scales"] == [float(v) for v in node["sigma_scales"]]
+    assert rows["spread"]["prior_sigma_mm"] == 30.0 and rows["spread"]["prior_sigma_scales"] == [1.0]
+    assert "(the cell's spread), one Gaussian of that sd" in describe_setup([rows["spread"]], setup)
+    if node["sigma_scales"] != [1.0]:
+        text = describe_setup([rows[None]], setup)
+        assert "mixture of Gaussians of sd sigma x" in text and "the cell's spread" not in text
+
+
+def evaluation_row(mode, prior, sigma_mm, setup):
+    from dvrk_radioguide.sim.evaluation import evaluate
+    return evaluate(mode, sigma_mm, 2, seed=1, noise="poisson", setup=setup, batch_size=2, time_budget_s=0.5,
+                    prior_sigma_mm=prior)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--runs", "0"], "--runs"),
     (["--sigma-mm", "-5"], "--sigma-mm"),
@@ -338,9 +363,10 @@ def test_the_bayesian_prior_can_be_matched_to_the_cell_and_the_paper_modes_have_
     base = controller_config(None)
     assert controller_config_for("hybrid", 30.0) is None and controller_config_for("bayes", None) is None
     cfg = controller_config_for("bayes", 30.0)
-    assert cfg["bayes_prior"]["sigma_mm"] == 30.0
-    assert {k: v for k, v in cfg["bayes_prior"].items() if k != "sigma_mm"} == \
-        {k: v for k, v in base["bayes_prior"].items() if k != "sigma_mm"}
+    # one Gaussian of that sd, whatever mixture the node's prior is
+    assert cfg["bayes_prior"]["sigma_mm"] == 30.0 and cfg["bayes_prior"]["sigma_scales"] == [1.0]
+    assert {k: v for k, v in cfg["bayes_prior"].items() if k not in ("sigma_mm", "sigma_scales")} == \
+        {k: v for k, v in base["bayes_prior"].items() if k not in ("sigma_mm", "sigma_scales")}
     assert cfg["bayes_posterior"] == base["bayes_posterior"]
     assert controller_config(None)["bayes_prior"]["sigma_mm"] == base["bayes_prior"]["sigma_mm"]  # not mutated
     parser = build_parser()

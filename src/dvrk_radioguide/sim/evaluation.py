@@ -99,12 +99,14 @@ def wilson_interval(successes, n, z=Z_95):
 
 def controller_config_for(mode, prior_sigma_mm=None):
     """The controller config of an evaluation: config/controller.yaml (None), or for a mode of
-    ``TIME_BUDGET_MODES`` with its prior's position sd set to ``prior_sigma_mm`` (the cell's target
-    spread when the evaluation matches the prior to it); the paper's modes have no prior."""
+    ``TIME_BUDGET_MODES`` with its position prior one Gaussian of sd ``prior_sigma_mm`` (the cell's
+    target spread when the evaluation matches the prior to it: the targets' own law, which a scale
+    mixture is not); the paper's modes have no prior."""
     if prior_sigma_mm is None or mode not in TIME_BUDGET_MODES:
         return None
     cfg = {name: dict(section) for name, section in controller_config(None).items()}
     cfg["bayes_prior"]["sigma_mm"] = float(prior_sigma_mm)
+    cfg["bayes_prior"]["sigma_scales"] = [1.0]
     return cfg
 
 
@@ -380,8 +382,9 @@ def evaluate(mode, sigma_mm, runs, seed=0, noise="paper", activity_scale=None, b
         "dtype": str(resolve_dtype(dtype)).replace("torch.", ""), "device": str(device),
     })
     if mode in TIME_BUDGET_MODES:
-        row["prior_sigma_mm"] = float(controller_config(None)["bayes_prior"]["sigma_mm"]
-                                      if prior_sigma_mm is None else prior_sigma_mm)
+        prior = (controller_config_for(mode, prior_sigma_mm) or controller_config(None))["bayes_prior"]
+        row["prior_sigma_mm"] = float(prior["sigma_mm"])
+        row["prior_sigma_scales"] = [float(v) for v in prior["sigma_scales"]]
     return row, results
 
 
@@ -440,11 +443,24 @@ def describe_setup(rows, setup):
          "has no phase step caps, only the budget. Success by t s: the tip first within %g mm by then."
          % (", ".join(sorted(TIME_BUDGET_MODES)), r["radius_mm"])
          for _ in [0] if any(row.get("time_budget_s") is not None for row in rows)]
-      + ["Prior of the Bayesian modes: the nominal target, position sd %s mm (%s)." % (
+      + ["Prior of the Bayesian modes: the nominal target, sigma %s mm (%s)%s." % (
           ", ".join(sorted({"%g" % row["prior_sigma_mm"] for row in rows if "prior_sigma_mm" in row})),
-          "the cell's spread" if all(row["prior_sigma_mm"] == row["sigma_mm"] for row in rows
-                                     if "prior_sigma_mm" in row) else "as given")
+          "the cell's spread" if all(row["prior_sigma_mm"] == row["sigma_mm"]
+                                     and _describe_scales(row.get("prior_sigma_scales")) == ONE_GAUSSIAN
+                                     for row in rows if "prior_sigma_mm" in row) else "as given",
+          "".join(sorted({_describe_scales(row.get("prior_sigma_scales")) for row in rows
+                          if "prior_sigma_mm" in row})))
          for _ in [0] if any("prior_sigma_mm" in row for row in rows)])
+
+
+ONE_GAUSSIAN = ", one Gaussian of that sd"
+
+
+def _describe_scales(scales):
+    """How a results row's position prior is shaped: one Gaussian, or the scale mixture's sds."""
+    if not scales or list(scales) == [1.0]:
+        return ONE_GAUSSIAN
+    return ", an equal-weight mixture of Gaussians of sd sigma x %s" % ", ".join("%g" % v for v in scales)
 
 
 def format_anytime_table(rows):

@@ -31,7 +31,8 @@ from ..control.modes import controller_config
 from ..control.protocol import NOISE_NAMES
 from ..probe.probe_model import detection_geometry, expected_cps_dist_angle
 from . import episodes as episodes_mod
-from .evaluation import ANYTIME_S, _number, _prior_sigma, _seed, anytime_of_hits, positive_int
+from .evaluation import (ANYTIME_S, _number, _prior_sigma, _seed, anytime_of_hits, controller_config_for,
+                         positive_int)
 from .simulator import CONTROL_PERIOD_S, default_kinematics
 
 #: the simulated arm's pace under the searcher's 12 mm setpoint steps (mm per 0.1 s cycle)
@@ -225,10 +226,9 @@ def main(argv=None, print_fn=print):
     torch.set_num_threads(args.threads)
     setup = episodes_mod.EpisodeSetup.from_config()
     setting = setup.noise_setting(args.noise, args.activity_scale)
-    cfg = {name: dict(section) for name, section in controller_config(None).items()}
     prior = args.sigma_mm if args.prior_sigma_mm == "spread" else args.prior_sigma_mm
-    if prior is not None:
-        cfg["bayes_prior"]["sigma_mm"] = float(prior)
+    cfg = controller_config_for("bayes", prior) or {name: dict(section)
+                                                    for name, section in controller_config(None).items()}
     if args.within_reach:
         cfg["bayes_prior"]["within_reach"] = True
     out = run_free_episodes(args.sigma_mm, args.runs, args.seed, setting, setup, cfg, args.batch_size,
@@ -236,7 +236,8 @@ def main(argv=None, print_fn=print):
     row = summarise(out, setup.radius_mm)
     row.update({"probe": "free", "sigma_mm": args.sigma_mm, "seed": args.seed, "noise": args.noise,
                 "activity_scale": setting.activity_scale, "dwell_s": setting.dwell_s, "r_mm": setting.params.r_mm,
-                "prior_sigma_mm": cfg["bayes_prior"]["sigma_mm"], "within_reach": cfg["bayes_prior"]["within_reach"],
+                "prior_sigma_mm": cfg["bayes_prior"]["sigma_mm"],
+                "prior_sigma_scales": cfg["bayes_prior"]["sigma_scales"], "within_reach": cfg["bayes_prior"]["within_reach"],
                 "box": not args.no_box, "step_mm": args.step_mm,
                 "turn_deg": cfg["bayes"]["turn_deg"] if args.turn_deg is None else args.turn_deg})
     print_fn(json.dumps(row))
