@@ -119,18 +119,21 @@ drl:
 bayes_prior:
   # Where the source may be before any reading. Default: the episodes' target spread
   # (config/episodes.yaml): the nominal target 45 mm from the start tip, 30 deg off the start
-  # axis at azimuth 90 deg, an isotropic Gaussian, sources at least min_depth_mm in front of the
-  # start detector face. One sigma for every spread: the widest, 70 mm (a narrower prior than
-  # the sources' spread would miss the outer ones; docs/results_poisson.md measures the matched one).
+  # axis at azimuth 90 deg, isotropic (sigma_scales below), sources at least min_depth_mm in front
+  # of the start detector face. One sigma for every spread: the widest, 70 mm (a narrower prior
+  # than the sources' spread would miss the outer ones; docs/results_poisson.md measures the
+  # matched one).
   distance_mm: 45.0
   angle_deg: 30.0
   azimuth_deg: 90.0
   sigma_mm: 70.0
-  # A scale mixture instead of one Gaussian: equal weights, sds sigma x each (of sigma_mm, or of
-  # point_sigma_mm below); a scale may repeat to weigh more. [0.43, 1.0, 1.0] (30 mm a third,
-  # 70 mm two thirds) met the 30 mm target and was within the noise of one Gaussian elsewhere
-  # (docs/results_poisson.md, "The twelfth pass"); one Gaussian until the whole table is measured.
-  sigma_scales: [1.0]
+  # The position prior's shape: an equal-weight mixture of Gaussians about that centre with sds
+  # sigma x each scale (sigma: sigma_mm, or point_sigma_mm below); a scale may repeat to weigh
+  # more, [1.0] is one Gaussian. This one, 30 mm a third and 70 mm two thirds (sd 60 mm per
+  # axis), puts more mass near the centre than one 70 mm Gaussian and keeps two thirds of it at
+  # that width: it found more sources at 30 mm and at half the activity, and within the noise as
+  # many at 50 and 70 mm (docs/results_poisson.md, "The thirteenth pass").
+  sigma_scales: [0.428571, 1.0, 1.0]
   min_depth_mm: 5.0
   # true: only sources the probe tip can be put on (the joint limits, the wrist straight or turned
   # up to 85 deg; no search touches a source elsewhere). Off: with it the searcher found no more

@@ -172,8 +172,12 @@ def test_an_arm_that_cannot_confirm_from_one_view_takes_the_other():
                            seed=3)
     builder = ObservationBuilder(KIN, BatchedCpsKalman.from_config(n, noise=setting.noise,
                                                                    like=torch.zeros(n, dtype=torch.float64)))
+    # one Gaussian of 10 mm: with this prior the arms come to the estimate once and stay there (a
+    # posterior whose 95 % radius crosses approach_radius_mm again restarts from view 0, which is
+    # right but is not what this test watches)
     ctl = make_controller("bayes", n, KIN, setting.params, setting.noise,
-                          config=config(bayes_prior={"sigma_mm": 10.0}, bayes={"max_stare_cycles": 10}))
+                          config=config(bayes_prior={"sigma_mm": 10.0, "sigma_scales": [1.0]},
+                                        bayes={"max_stare_cycles": 10}))
     mass_within = ctl.posterior.mass_within
     below = 0.98 * ctl.section["stop_probability"]
     ctl.posterior.mass_within = lambda *a, **k: mass_within(*a, **k).clamp_max(below)
@@ -275,13 +279,18 @@ def test_the_planner_leaves_a_pose_below_every_hypothesis():
     assert float(tip[0, 2]) > -0.21
 
 
-@pytest.mark.parametrize("sigma_mm, ref_mm, draws", [(70.0, 35.0, 32), (50.0, 35.0, 16), (30.0, 35.0, 8),
-                                                      (70.0, 0.0, 8), (200.0, 35.0, 256)])
-def test_the_planner_draws_more_targets_for_a_wider_prior(sigma_mm, ref_mm, draws):
-    """targets x (sigma / targets_sigma_mm)^2 draws, never fewer than targets, at most 256; each
-    draw gives the plan its own candidates (1 + 2 per standoff), besides the retreats, stay and keep."""
+@pytest.mark.parametrize("sigma_mm, scales, ref_mm, draws", [
+    (70.0, [1.0], 35.0, 32), (50.0, [1.0], 35.0, 16), (30.0, [1.0], 35.0, 8), (70.0, [1.0], 0.0, 8),
+    (200.0, [1.0], 35.0, 256),
+    # the node's mixture: sd 70 x sqrt((0.43^2 + 1 + 1) / 3) = 59.7 mm per axis, so 23 draws
+    (70.0, [0.428571, 1.0, 1.0], 35.0, 23)])
+def test_the_planner_draws_more_targets_for_a_wider_prior(sigma_mm, scales, ref_mm, draws):
+    """targets x (sd / targets_sigma_mm)^2 draws (sd: the prior's per axis), never fewer than
+    targets, at most 256; each draw gives the plan its own candidates (1 + 2 per standoff),
+    besides the retreats, stay and keep."""
     setting = SETUP.noise_setting("poisson")
-    cfg = config(bayes_prior={"sigma_mm": sigma_mm}, bayes_planner={"targets": 8, "targets_sigma_mm": ref_mm})
+    cfg = config(bayes_prior={"sigma_mm": sigma_mm, "sigma_scales": scales},
+                 bayes_planner={"targets": 8, "targets_sigma_mm": ref_mm})
     ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise, config=cfg)
     q0 = torch.as_tensor(SETUP.start_q).reshape(1, 6)
     ctl.reset(observation(q0, float("nan")))

@@ -39,8 +39,11 @@ def test_each_second_says_where_the_probe_looked_and_what_the_posterior_holds(st
         assert r["distance_mm"] >= 0 and 0 <= r["angle_deg"] <= 180 and r["counts"] >= 0
         assert r["r95_mm"] > 0 and r["mean_error_mm"] >= 0 and r["activity"] > 0
         assert len(r["tip_mm"]) == 3
-    # the first second: the prior's width (the node's 70 mm, about 2.8 sd for 95 % in 3-D)
-    assert rows[0]["r95_mm"] > 100.0
+    # the first second: near the prior's width (the node's prior holds 95 % within some 180 mm;
+    # a second's few counts narrow it), and tight at the end of a run that found the source
+    assert rows[0]["r95_mm"] > 50.0
+    if strong_nominal["hit_s"] is not None:
+        assert rows[-1]["r95_mm"] < 0.1 * rows[0]["r95_mm"]
 
 
 def test_per_second_sums_the_counts_of_each_second():
