@@ -446,20 +446,23 @@ def describe_setup(rows, setup):
       + ["Prior of the Bayesian modes: the nominal target, sigma %s mm (%s)%s." % (
           ", ".join(sorted({"%g" % row["prior_sigma_mm"] for row in rows if "prior_sigma_mm" in row})),
           "the cell's spread" if all(row["prior_sigma_mm"] == row["sigma_mm"]
-                                     and _describe_scales(row.get("prior_sigma_scales")) == ONE_GAUSSIAN
+                                     and _one_gaussian(row.get("prior_sigma_scales"))
                                      for row in rows if "prior_sigma_mm" in row) else "as given",
           "".join(sorted({_describe_scales(row.get("prior_sigma_scales")) for row in rows
                           if "prior_sigma_mm" in row})))
          for _ in [0] if any("prior_sigma_mm" in row for row in rows)])
 
 
-ONE_GAUSSIAN = ", one Gaussian of that sd"
+def _one_gaussian(scales):
+    """Whether a results row's position prior is one Gaussian (rows from before the mixture
+    carry no scales)."""
+    return not scales or list(scales) == [1.0]
 
 
 def _describe_scales(scales):
     """How a results row's position prior is shaped: one Gaussian, or the scale mixture's sds."""
-    if not scales or list(scales) == [1.0]:
-        return ONE_GAUSSIAN
+    if _one_gaussian(scales):
+        return ", one Gaussian of that sd"
     return ", an equal-weight mixture of Gaussians of sd sigma x %s" % ", ".join("%g" % v for v in scales)
 
 

@@ -227,8 +227,8 @@ def main(argv=None, print_fn=print):
     setup = episodes_mod.EpisodeSetup.from_config()
     setting = setup.noise_setting(args.noise, args.activity_scale)
     prior = args.sigma_mm if args.prior_sigma_mm == "spread" else args.prior_sigma_mm
-    cfg = controller_config_for("bayes", prior) or {name: dict(section)
-                                                    for name, section in controller_config(None).items()}
+    # (each call reads the file afresh, so the within_reach change below touches no shared dict)
+    cfg = controller_config_for("bayes", prior) or controller_config(None)
     if args.within_reach:
         cfg["bayes_prior"]["within_reach"] = True
     out = run_free_episodes(args.sigma_mm, args.runs, args.seed, setting, setup, cfg, args.batch_size,
