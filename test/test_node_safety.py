@@ -259,7 +259,7 @@ def _summary(**over):
 
 def test_abort_summary_keys():
     s = _summary()
-    assert s["schema_version"] == 3 and s["abort_kind"] == "stale_js" and s["t_last_command"] < s["t_abort"]
+    assert s["schema_version"] == 4 and s["abort_kind"] == "stale_js" and s["t_last_command"] < s["t_abort"]
     with pytest.raises(RunRecordError, match="abort_kind"):
         _summary(abort_kind=None)
     with pytest.raises(RunRecordError, match="abort_kind"):
@@ -283,6 +283,14 @@ def test_abort_summary_keys():
     v2["schema_version"] = 3
     with pytest.raises(RunRecordError, match="kinematics_check"):
         validate_summary(v2)
+    # A version-3 record (before the resolved controller config was kept) reads without it only.
+    v3 = json.loads(json.dumps(ok))
+    del v3["controller_config"]
+    v3["schema_version"] = 3
+    validate_summary(v3)
+    v3["schema_version"] = 4
+    with pytest.raises(RunRecordError, match="controller_config"):
+        validate_summary(v3)
 
 
 # -- the console read that Ctrl+C can interrupt -----------------------------------------------------

@@ -19,6 +19,7 @@ from dvrk_radioguide.run.localize_run import reading_counts, step_caps
 from dvrk_radioguide.run.markers import SPHERE_LIST
 from dvrk_radioguide.run.outcomes import EXIT_LOCALIZED, EXIT_NOT_LOCALIZED
 from dvrk_radioguide.run.params import read_params
+from dvrk_radioguide.run.run_record import read_summary
 from dvrk_radioguide.run.startup import RunSetup
 from dvrk_radioguide.run.transport import Reading
 from dvrk_radioguide.sim import evaluation
@@ -106,3 +107,21 @@ def test_the_run_decides_exactly_as_the_evaluation_s_bayes_controller(tmp_path):
                 assert torch.allclose(a, b, rtol=0.0, atol=1e-12), name
             else:
                 assert torch.equal(a, b), name
+
+
+def test_the_record_holds_the_prior_and_settings_that_ran(tmp_path):
+    """The summary keeps the controller config as the run resolved it, so a reader of a record
+    sees which prior and which searcher settings ran without the file (which may have changed
+    since: its SHA-256 says only whether it did)."""
+    path = tmp_path / "controller.yaml"
+    path.write_text("bayes_prior:\n  sigma_mm: 40.0\n  sigma_scales: [0.5, 1.0]\n  activity_min: 0.25\n")
+    r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, max_steps=5, config=str(path),
+            fake={"noise": "poisson", "seed": 4})
+    assert r.go() in (EXIT_LOCALIZED, EXIT_NOT_LOCALIZED)
+    s = read_summary(r.run.record_dir)
+    assert s["schema_version"] == 4
+    prior = s["controller_config"]["bayes_prior"]
+    assert prior["sigma_mm"] == 40.0 and prior["sigma_scales"] == [0.5, 1.0] and prior["activity_min"] == 0.25
+    # keys the file left out are there with the defaults the run used
+    assert prior["activity_max"] == r.setup.config["bayes_prior"]["activity_max"]
+    assert s["controller_config"]["bayes_planner"] == r.setup.config["bayes_planner"]

@@ -807,6 +807,7 @@ class LocalizeRun:
             wall_duration_s=t.wall_time() - self.wall_start, started_at=self.started_at, arm=s.arm_name,
             frame_id=s.frame, rate_hz=s.rate, servo_rate_hz=s.servo_rate, use_sim_time=t.use_sim_time,
             config_path=s.config_path, config_sha256=file_sha256(s.config_path),
+            controller_config=s.config,
             policy_path=s.policy_path, policy_sha256=file_sha256(s.policy_path) if s.policy_path else None,
             start_joints=s.start_q.tolist(),
             registered_target=None if self.registered is None else list(self.registered),

@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 OUTCOMES = ("localized", "not_localized", "aborted")
 
 _NUM = (int, float)
@@ -52,6 +52,8 @@ SUMMARY_FIELDS = collections.OrderedDict([
     ("use_sim_time", ("bool", True, "whether the run used simulated time")),
     ("config_path", ("str", True, "controller config file")),
     ("config_sha256", ("str", True, "SHA-256 of that file")),
+    ("controller_config", ("dict", False, "the controller config as the run resolved it: every section, defaults "
+                                          "filled in (the Bayesian prior and searcher settings, the policy path)")),
     ("policy_path", ("str", False, "policy file of the mode (None for scan)")),
     ("policy_sha256", ("str", False, "SHA-256 of the policy file (None for scan)")),
     ("start_joints", ("list", True, "start joint configuration")),
@@ -76,7 +78,7 @@ SUMMARY_FIELDS = collections.OrderedDict([
 #: summary (a record written before) may lack them.
 ADDED = {"abort_kind": (2, None), "t_abort": (2, None), "t_last_command": (2, None), "dry_run": (2, False),
          "safety": (2, None), "rejected_js": (2, None), "kinematics_check": (3, None), "probe_config_path": (3, None),
-         "probe_config_sha256": (3, None), "instrument": (3, None)}
+         "probe_config_sha256": (3, None), "instrument": (3, None), "controller_config": (4, None)}
 
 #: ``abort_kind`` codes: kind -> meaning (docs/localize_node.md, "Faults and aborts").
 ABORT_KINDS = collections.OrderedDict([
