@@ -180,6 +180,13 @@ bayes_planner:
   standoffs_mm: [30.0, 15.0, 6.0]
   max_travel_mm: 60.0     # candidates on the line from the tip; those down the shaft are never cut short
   retreat_mm: [20.0, 40.0] # and the tip drawn back along the shaft, the wrist straight
+  # Sources just under the start face beside the start are the ones found least: from a tip at
+  # or below the face the wrist cannot turn the probe up at them, and down the shaft sees only a
+  # thin column under them. [30.0]: for such draws (no line from the tip can look at them) only,
+  # also candidates on the line from a point 30 mm above the start tip: oblique looks from above
+  # the face. Off: with it 0.71 of the sources at 70 mm against 0.68, but 3 false self-stops in
+  # 1408 Poisson runs against none (docs/results_poisson.md, "The fourteenth pass").
+  anchor_heights_mm: []
   mi_bins: 128
   horizon_s: 2.0
   tip_speed_mm_s: 120.0

@@ -279,6 +279,60 @@ def test_the_planner_leaves_a_pose_below_every_hypothesis():
     assert float(tip[0, 2]) > -0.21
 
 
+def test_a_source_beside_and_above_the_tip_gets_a_look_from_above_the_face():
+    """From a tip 40 mm below the start, a draw 5 mm under the start face and 78 mm to the side:
+    the wrist cannot turn the probe up at it from the tip, so only the shaft line looked at it,
+    steeply from above. An anchor 30 mm above the start tip adds oblique looks at it from above
+    the face; a draw in front of the tip, which the lines from the tip reach, gets none."""
+    setting = SETUP.noise_setting("poisson")
+    cfg = config(bayes_planner={"anchor_heights_mm": [30.0], "standoffs_mm": [30.0, 15.0, 6.0]})
+    ctl = make_controller("bayes", 1, KIN, setting.params, setting.noise, config=cfg)
+    q0 = torch.as_tensor(SETUP.start_q).reshape(1, 6)
+    ctl.reset(observation(q0, float("nan")))
+    start, start_axis = KIN.probe_tip_axis(q0)
+    q = q0.clone()
+    q[0, 2] += 0.04
+    tip, axis = KIN.probe_tip_axis(q)
+    idx = torch.tensor([0])
+    beside = 1e3 * start[0] + torch.tensor([60.0, 50.0, -5.0], dtype=torch.float64)
+    ahead = 1e3 * tip[0] + torch.tensor([20.0, 0.0, -30.0], dtype=torch.float64)
+    targets = torch.stack([torch.cat([beside, torch.zeros(1, dtype=torch.float64)]),
+                           torch.cat([ahead, torch.zeros(1, dtype=torch.float64)])])[None]
+    anchors = ctl._anchors(idx)
+    assert torch.allclose(anchors[0, 0], start[0] - 0.03 * start_axis[0])
+    planner = ctl.planner
+    c_tip, c_axis = planner.candidates(tip, axis, targets, tip, axis, anchors)
+    assert c_tip.shape == (1, 10 * 2 + 4, 3)  # per draw: look, 2 lines x 3 standoffs, 3 anchor points
+    ok = planner.usable(idx, c_tip, c_axis, 2, 1)[0]
+    at = lambda family, draw: family * 2 + draw  # noqa: E731
+    # the beside draw: no line from the tip; the shaft line, and now the anchor's
+    assert not any(bool(ok[at(f, 0)]) for f in (0, 1, 3, 5))
+    assert all(bool(ok[at(f, 0)]) for f in (2, 4, 6))
+    usable = [f for f in (7, 8, 9) if bool(ok[at(f, 0)])]
+    assert usable
+    for f in usable:
+        i = at(f, 0)
+        look = 1e-3 * beside - c_tip[0, i]
+        assert float(torch.dot(c_axis[0, i], look / look.norm())) > 0.9999
+        shaft_axis = c_axis[0, at(2, 0)]
+        assert math.degrees(math.acos(float(torch.dot(c_axis[0, i], shaft_axis)))) > 20.0
+    # the farthest standoff's tip lies above the start face
+    i = at(7, 0)
+    assert bool(ok[i]) and float(torch.dot(c_tip[0, i] - start[0], start_axis[0])) < 0.0
+    # the draw ahead of the tip keeps its lines from the tip and gets no anchor look
+    assert any(bool(ok[at(f, 1)]) for f in (1, 3, 5))
+    assert not any(bool(ok[at(f, 1)]) for f in (7, 8, 9))
+    # without anchors the candidates are as before
+    plain = make_controller("bayes", 1, KIN, setting.params, setting.noise,
+                            config=config(bayes_planner={"anchor_heights_mm": []}))
+    plain.reset(observation(q0, float("nan")))
+    seen = []
+    build = plain.planner.candidates
+    plain.planner.candidates = lambda *a: seen.append(a[5]) or build(*a)
+    plain.planner.plan(idx, tip, axis, tip, axis)
+    assert seen == [None]
+
+
 @pytest.mark.parametrize("sigma_mm, scales, ref_mm, draws", [
     (70.0, [1.0], 35.0, 32), (50.0, [1.0], 35.0, 16), (30.0, [1.0], 35.0, 8), (70.0, [1.0], 0.0, 8),
     (200.0, [1.0], 35.0, 256),

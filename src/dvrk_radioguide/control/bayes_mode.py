@@ -178,7 +178,8 @@ class BayesController(Controller):
                                         dt, dev, seed=self.section["seed"],
                                         sigma_scales=self.prior_cfg["sigma_scales"])
         self._box_cfg = safety if isinstance(safety, dict) else load_safety_config(safety)
-        self.planner = BayesPlanner(kinematics, self.posterior, noise, config["bayes_planner"], box=self._in_box)
+        self.planner = BayesPlanner(kinematics, self.posterior, noise, config["bayes_planner"], box=self._in_box,
+                                    anchors=self._anchors)
         if self.prior_cfg["within_reach"]:
             # looser than the planner's check (no margins, the whole wrist): a source the arm can
             # just touch stays in the prior
@@ -235,6 +236,12 @@ class BayesController(Controller):
         side = c["box_side_m"] - m
         return (local[..., 0].abs() <= side) & (local[..., 1].abs() <= side) \
             & (local[..., 2] >= -c["box_above_m"] + m) & (local[..., 2] <= c["box_below_m"] - m)
+
+    def _anchors(self, idx):
+        """The planner's anchors (k, A, 3) m for arms idx: the start tip (the box's origin) raised by
+        each of ``bayes_planner.anchor_heights_mm`` against the start axis, above the start face."""
+        h = torch.tensor(self.cfg["bayes_planner"]["anchor_heights_mm"], dtype=self.dtype, device=self.device)
+        return self.box_origin[idx][:, None] - 1e-3 * h[None, :, None] * self.box_frame[idx][:, None, :, 2]
 
     def _within_reach(self, p_mm, idx):
         """(k, P) bool: points p_mm (k, P, 3) the probe tip can be put on, looking down the shaft

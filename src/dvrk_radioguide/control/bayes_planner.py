@@ -5,8 +5,11 @@ prior: a wider region needs more directions to look in) and builds, for each, ca
 poses that point at it: from where the tip is (look only), and at each of the ``standoffs_mm``
 short of it on the line from the tip (the tip moving at most ``max_travel_mm`` that way) and on
 the line from the remote centre of motion (down the shaft).
-The tip drawn back along the shaft (``retreat_mm``), the current pose and the last goal are
-candidates too.
+For a draw that no line from the tip can look at (beside and above the tip: the wrist cannot turn
+the probe up at it), also the points short of it on the line from each anchor, a point
+``anchor_heights_mm`` above the start tip against the start axis: an oblique look from above the
+start face, where down the shaft sees only a thin column under the draw. The tip drawn back along
+the shaft (``retreat_mm``), the current pose and the last goal are candidates too.
 
 Score of a candidate c: the expected information of the readings of a horizon ``horizon_s``
 taken at c about the source (position and activity), divided by horizon + travel time. The
@@ -55,6 +58,11 @@ BAYES_PLANNER_SCHEMA = {
     "standoffs_mm": Field(list, [30.0, 15.0, 6.0], "candidate tips this far short of a draw (mm)", low=0.0),
     "max_travel_mm": Field(float, 60.0, "a candidate tip on the line from the tip is at most this far from "
                            "the current tip (mm)", low=1.0, high=500.0),
+    # Sources just under the start face beside the start are the ones the searcher found least:
+    # from a tip at or below the face only the shaft line looks at them (docs/results_poisson.md).
+    "anchor_heights_mm": Field(list, [], "for draws no line from the tip can look at, candidates also on the "
+                               "line from the start tip raised this far against the start axis (mm; []: none)",
+                               low=0.0, high=200.0),
     "retreat_mm": Field(list, [20.0, 40.0], "candidates with the tip drawn back this far along the shaft, the "
                         "wrist straight (mm)", low=0.0),
     "mi_bins": Field(int, 128, "bins of the reading coordinate in the information bound", low=8, high=4096),
@@ -170,7 +178,7 @@ class ArmReach:
 class BayesPlanner:
     """Chooses a goal pose (tip, axis) per arm from the posterior (``BayesPosterior``)."""
 
-    def __init__(self, kinematics, posterior, noise, cfg, control_period_s=0.1, box=None):
+    def __init__(self, kinematics, posterior, noise, cfg, control_period_s=0.1, box=None, anchors=None):
         self.kin = kinematics
         self.post = posterior
         self.cfg = dict(cfg)
@@ -181,6 +189,7 @@ class BayesPlanner:
         self.sigma_rel2 = float(noise.sigma_rel) ** 2
         self.dt = float(control_period_s)
         self.box = box  # callable tip (k, ..., 3) m, idx -> bool, or None
+        self.anchors = anchors  # callable idx -> (k, A, 3) m (the anchor points), or None
 
     def draws(self, idx):
         """How many posterior draws the candidates of arms idx are built around: one number for
@@ -247,7 +256,7 @@ class BayesPlanner:
             value[s] = self.detection(idx[s], tip_mm[s], axis[s], horizon_s)
         return value
 
-    def candidates(self, tip, axis, targets, keep_tip, keep_axis):
+    def candidates(self, tip, axis, targets, keep_tip, keep_axis, anchors=None):
         """Candidate tips (k, C, 3) m and axes (k, C, 3), last two: stay and keep the last goal.
 
         Per target x: look at it from here; and for each standoff s, the points s short of it on
@@ -258,6 +267,9 @@ class BayesPlanner:
         candidates' axis points at x from the candidate tip. Besides, the tip drawn back along
         the shaft by each of ``retreat_mm``, the wrist straight: the way out of a pose from which
         every source hypothesis needs more wrist than the arm has (the source above the tip).
+        ``anchors`` (k, A, 3) m or None: per anchor and standoff, the point s short of x on the
+        line from the anchor, after the lines above and before the retreats (``plan`` keeps them
+        only for draws the lines from the tip cannot look at).
         """
         k, t = targets.shape[0], targets.shape[1]
         x = 1e-3 * targets[..., :3]                         # (k, T, 3) m
@@ -271,6 +283,12 @@ class BayesPlanner:
             length = way.norm(dim=-1, keepdim=True)
             tips.append(tip[:, None] + way * (cap / length.clamp_min(1e-12)).clamp_max(1.0))
             tips.append(x - 1e-3 * s * u_rcm)
+        if anchors is not None:
+            for a in range(anchors.shape[1]):
+                rel_a = x - anchors[:, a][:, None]
+                u_a = rel_a / rel_a.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+                for s in self.cfg["standoffs_mm"]:
+                    tips.append(x - 1e-3 * s * u_a)
         c_tip = torch.cat(tips, 1)
         xx = x.repeat(1, len(tips), 1)
         look = xx - c_tip
@@ -283,22 +301,39 @@ class BayesPlanner:
         c_axis = torch.cat([c_axis] + [shaft[:, None]] * len(back) + [axis[:, None], keep_axis[:, None]], 1)
         return c_tip, c_axis
 
+    def usable(self, idx, c_tip, c_axis, draws, anchors=0):
+        """(k, C) bool: which candidates (``candidates``' order, for ``draws`` draws and ``anchors``
+        anchors) the plan may choose: those the arm can take inside the box; of the anchor lines
+        only those of draws that no line from the tip can look at; staying, always."""
+        ok = self.reach.ok(c_tip, c_axis)
+        if self.box is not None:
+            ok = ok & self.box(c_tip, idx)
+        if anchors:
+            # Kept for every draw, the looks from above the face found fewer sources at activity 1,
+            # 70 mm, and two false declarations (docs/results_poisson.md, "The fourteenth pass").
+            ns = len(self.cfg["standoffs_mm"])
+            k = ok.shape[0]
+            lines = ok[:, :(1 + 2 * ns) * draws].reshape(k, 1 + 2 * ns, draws)  # look, then (tip, shaft) per standoff
+            from_tip = lines[:, 0] | lines[:, 1::2].any(1)                      # (k, draws)
+            first, n = (1 + 2 * ns) * draws, anchors * ns
+            ok[:, first:first + n * draws] &= ~from_tip.repeat(1, n)
+        ok[:, -2] = True  # staying where the arm is is always possible
+        return ok
+
     def plan(self, idx, tip, axis, keep_tip, keep_axis, r95=None):
         """Goal tip (k, 3) m, axis (k, 3) and its score for arms idx at tip, axis (k, 3); ``r95``
         (k,): their posteriors' 95 % radii (mm), if the caller has them."""
         cfg = self.cfg
         targets = self.post.sample(self.draws(idx), idx)
-        c_tip, c_axis = self.candidates(tip, axis, targets, keep_tip, keep_axis)
+        anchors = self.anchors(idx) if self.anchors is not None and cfg["anchor_heights_mm"] else None
+        c_tip, c_axis = self.candidates(tip, axis, targets, keep_tip, keep_axis, anchors)
         info = self.look_value(idx, 1e3 * c_tip, c_axis, cfg["horizon_s"], r95)
         move = (c_tip - tip[:, None]).norm(dim=-1) * 1e3 / cfg["tip_speed_mm_s"]
         turn = torch.acos((c_axis * axis[:, None]).sum(-1).clamp(-1.0, 1.0)) / math.radians(cfg["turn_speed_deg_s"])
         travel = torch.ceil(torch.maximum(move, turn) / self.dt - 1e-9) * self.dt
         score = info / (cfg["horizon_s"] + cfg["travel_weight"] * travel)
         score[:, -1] = score[:, -1] * (1.0 + cfg["keep_bonus"])
-        ok = self.reach.ok(c_tip, c_axis)
-        if self.box is not None:
-            ok = ok & self.box(c_tip, idx)
-        ok[:, -2] = True  # staying where the arm is is always possible
+        ok = self.usable(idx, c_tip, c_axis, targets.shape[1], 0 if anchors is None else anchors.shape[1])
         score = torch.where(ok, score, torch.full_like(score, -math.inf))
         # (a NaN score would win an argmax: none is expected, but it must never pick a pose)
         score = torch.nan_to_num(score, nan=-math.inf)
