@@ -180,6 +180,8 @@ class BayesController(Controller):
         self._box_cfg = safety if isinstance(safety, dict) else load_safety_config(safety)
         self.planner = BayesPlanner(kinematics, self.posterior, noise, config["bayes_planner"], box=self._in_box,
                                     anchors=self._anchors)
+        heights = config["bayes_planner"]["anchor_heights_mm"]
+        self._anchor_heights_m = 1e-3 * torch.tensor(heights, dtype=dt, device=dev)
         if self.prior_cfg["within_reach"]:
             # looser than the planner's check (no margins, the whole wrist): a source the arm can
             # just touch stays in the prior
@@ -240,8 +242,8 @@ class BayesController(Controller):
     def _anchors(self, idx):
         """The planner's anchors (k, A, 3) m for arms idx: the start tip (the box's origin) raised by
         each of ``bayes_planner.anchor_heights_mm`` against the start axis, above the start face."""
-        h = torch.tensor(self.cfg["bayes_planner"]["anchor_heights_mm"], dtype=self.dtype, device=self.device)
-        return self.box_origin[idx][:, None] - 1e-3 * h[None, :, None] * self.box_frame[idx][:, None, :, 2]
+        h = self._anchor_heights_m
+        return self.box_origin[idx][:, None] - h[None, :, None] * self.box_frame[idx][:, None, :, 2]
 
     def _within_reach(self, p_mm, idx):
         """(k, P) bool: points p_mm (k, P, 3) the probe tip can be put on, looking down the shaft
