@@ -118,7 +118,8 @@ def test_a_declaration_comes_from_two_views_of_the_estimate():
     """Readings from one pose fix only the rate there, which a stronger source farther along the
     axis gives too: the stop rule confirms from a second view, turned confirm_turn_deg about the
     estimate. Paper-like noise and sources near the nominal target: every arm that declares has
-    looked from two directions that far apart, and declared within 5 mm of the source."""
+    looked from two directions that far apart, been audited, and declared within 5 mm of the
+    source."""
     from dvrk_radioguide.probe.cps_filter import BatchedCpsKalman
     from dvrk_radioguide.control.observation import ObservationBuilder
     from dvrk_radioguide.sim.simulator import BatchedSimulator
@@ -148,6 +149,8 @@ def test_a_declaration_comes_from_two_views_of_the_estimate():
             assert left_axes[i], "arm %d declared from one view" % i
             assert max(_angle_deg(a, axis_before[i]) for a in left_axes[i]) >= 0.6 * turn
             assert float(sim.last_info["distance_mm"][i]) <= 5.0
+            # and the audit (as configured) looked before it did
+            assert int(ctl.audits[i]) >= 1
         declared |= dec.localized
         if bool(dec.done.all()):
             break

@@ -125,3 +125,23 @@ def test_the_record_holds_the_prior_and_settings_that_ran(tmp_path):
     # keys the file left out are there with the defaults the run used
     assert prior["activity_max"] == r.setup.config["bayes_prior"]["activity_max"]
     assert s["controller_config"]["bayes_planner"] == r.setup.config["bayes_planner"]
+
+
+def test_the_operator_is_told_when_the_stop_s_audit_keeps_the_arm_from_declaring(tmp_path):
+    """A veto (the audit's draws put the source elsewhere) is a turn in the run the operator
+    should see: one line at the step it happens, none while there is none."""
+    r = Run(tmp_path, mode="bayes", noise="poisson", retract_mm=0, max_steps=6, fake={"noise": "poisson", "seed": 4})
+    ctl = r.run.controller
+    act, calls = ctl.act, []
+
+    def act_vetoed_once(obs):
+        decision = act(obs)
+        calls.append(1)
+        if len(calls) == 3:
+            ctl.inner.vetoes[0] += 1
+        return decision
+
+    ctl.act = act_vetoed_once
+    assert r.go() in (EXIT_LOCALIZED, EXIT_NOT_LOCALIZED)
+    said = [line for line in r.lines if "the audit of the posterior" in line]
+    assert len(said) == 1 and said[0].startswith("[localize] step 3:"), said

@@ -50,6 +50,7 @@ from ..robot import psm_model
 from .angle_module import AngleEstimate
 from .bayes_planner import BAYES_PLANNER_SCHEMA, ArmReach, BayesPlanner, _rotate_towards, across
 from .bayes_posterior import BAYES_POSTERIOR_SCHEMA, BayesPosterior
+from .posterior_audit import audit
 from .controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
 from .observation import ProbeHistory
 from .safety import load_safety_config
@@ -116,6 +117,11 @@ BAYES_SCHEMA = {
     # cycles held at a view without confirming, the probe takes the other view.
     "max_stare_cycles": Field(int, 20, "held this long at one view without confirming: take the other", low=1,
                               high=100000),
+    "stop_audit_draws": Field(int, 0, "before declaring, importance-sample this many draws about the particles and "
+                              "the tip; declare only if they too put the stop probability within the stop radius "
+                              "(0: off; control/posterior_audit.py)", low=0, high=1000000),
+    "stop_audit_reach_mm": Field(float, 30.0, "... the draws about the tip reach this far (mm)", low=1.0,
+                                 high=500.0),
     "hold_tol_mm": Field(float, 1.0, "the tip is at the goal within this (mm)", low=0.01, high=50.0),
     "travel_look_draws": Field(int, 0, "while the tip travels to a goal, the axis looks at the best of this "
                                "many posterior draws (0: at the goal's)", low=0, high=256),
@@ -207,6 +213,11 @@ class BayesController(Controller):
         self.setpoint = z(n, 6)
         self.box_origin, self.box_frame = z(n, 3), torch.eye(3, dtype=dt, device=dev).repeat(n, 1, 1)
         self.last_near = z(n)
+        # the stop's audit: its own random stream, and how often it ran and said no, per arm
+        self._audit_gen = torch.Generator(device=dev)
+        self._audit_gen.manual_seed(int(self.section["seed"]) + 1)
+        self.audits = torch.zeros(n, dtype=torch.long, device=dev)
+        self.vetoes = torch.zeros(n, dtype=torch.long, device=dev)
         self.lower = torch.as_tensor(self._limits()[0], dtype=dt, device=dev)
         self.upper = torch.as_tensor(self._limits()[1], dtype=dt, device=dev)
         self._eye6 = torch.eye(6, dtype=dt, device=dev)
@@ -334,6 +345,8 @@ class BayesController(Controller):
         self.steps[idx] = 0
         self.p2_steps[idx] = 0
         self.confirm[idx] = 0
+        self.audits[idx] = 0
+        self.vetoes[idx] = 0
         self._leave_views(idx)
         self.plan_age[idx] = 10 ** 6  # plan at the first cycle
         self.dwelt[idx] = 0
@@ -401,6 +414,8 @@ class BayesController(Controller):
         found = torch.zeros_like(confirmed)
         if _any(confirmed | stared):
             found = self._views(idx, confirmed, stared)
+            if _any(found) and s["stop_audit_draws"] > 0:
+                found = self._audited(idx, tip, found)
         self.localized[idx] = self.localized[idx] | found
         self.done[idx] = self.done[idx] | found
         # goal: approach the estimate once the posterior is tight, else the planner's choice
@@ -507,6 +522,27 @@ class BayesController(Controller):
         self.view[arms[switch]] = 1 - at[m][switch]
         self.confirm[arms[switch]] = 0
         self.stare[arms] = 0
+        return found
+
+    def _audited(self, idx, tip, found):
+        """Of the arms idx about to declare (found), those the audit (control/posterior_audit.py)
+        also puts at the tip; the others start again from the audit's draws and first view."""
+        s = self.section
+        f = torch.nonzero(found).flatten()
+        mass, _, drawn = audit(self.posterior, idx[f], tip[f], s["stop_radius_mm"], s["stop_audit_draws"],
+                               s["stop_audit_reach_mm"], self._audit_gen)
+        ok = mass >= s["stop_probability"]
+        self.audits[idx[f]] += 1
+        if not _any(~ok):
+            return found
+        bad = torch.nonzero(~ok).flatten()
+        arms = idx[f[bad]]
+        self.posterior.replace(arms, *(t[bad] for t in drawn), generator=self._audit_gen)
+        self.vetoes[arms] += 1
+        self._leave_views(arms)
+        self.confirm[arms] = 0
+        found = found.clone()
+        found[f[bad]] = False
         return found
 
     def _second_view(self, idx, u):

@@ -592,6 +592,26 @@ class BayesPosterior:
         self.owed[idx] = self.owed[idx] + P * int(self.cfg["mh_steps"])
         self.moves[idx] += 1
 
+    def replace(self, idx, theta, lw, done, pend, generator):
+        """The particles of arms idx become P of the weighted draws theta (k, M, 4) (log weights
+        lw (k, M) against this posterior, their history log-likelihoods done and pend), by
+        systematic resampling from ``generator``; the moves a resampling owes follow."""
+        k, P = idx.shape[0], self.P
+        w = torch.nan_to_num(torch.softmax(lw, -1), nan=0.0)
+        cdf = torch.cumsum(w, -1)
+        cdf = cdf / cdf[:, -1:].clamp_min(1e-300)
+        u = torch.rand(k, 1, generator=generator, dtype=self.dtype, device=self.device)
+        pick = torch.searchsorted(cdf, (u + torch.arange(P, dtype=self.dtype, device=self.device)) / P)
+        pick = pick.clamp_max(theta.shape[1] - 1)
+        pick = torch.gather(pick, 1, torch.argsort(torch.rand(k, P, generator=generator, dtype=self.dtype,
+                                                              device=self.device), -1))
+        self.theta[idx] = torch.gather(theta, 1, pick[..., None].expand(k, P, 4))
+        self.ll_done[idx] = torch.gather(done, 1, pick)
+        self.ll_pend[idx] = torch.gather(pend, 1, pick)
+        self.lw[idx] = 0.0
+        self.owed[idx] = self.owed[idx] + P * int(self.cfg["mh_steps"])
+        self.moves[idx] += 1
+
     def _pay(self, idx):
         """MH moves owed by arms idx, at most ``mh_budget`` particle x entry evaluations each.
 

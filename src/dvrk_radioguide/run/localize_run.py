@@ -472,6 +472,7 @@ class LocalizeRun:
         self._publish_observation(obs, None)
         outcome, reason = "not_localized", None
         pending = None  # the last observation's log, done while the next decision streams
+        vetoes = self._stop_vetoes()
         while True:
             self._watchdog("the localisation")
             t_dec = t.now()
@@ -479,6 +480,10 @@ class LocalizeRun:
             decision = self.controller.act(obs)
             self.decision_ms.append(1e3 * (time.perf_counter() - wall0))
             self.decision_times.append(t_dec)
+            if self._stop_vetoes() > vetoes:
+                vetoes = self._stop_vetoes()
+                self.say("[localize] step %d: the stop was not declared: the audit of the posterior (importance "
+                         "draws about the tip) puts the source elsewhere; searching on" % (self.moved + 1))
             if bool(self.controller.refused[0]):
                 raise self._abort("the controller's safety envelope refused its command at step %d (the arm holds "
                                   "its last setpoint)" % (self.moved + 1), EXIT_ROBOT, "envelope")
@@ -660,6 +665,11 @@ class LocalizeRun:
             self.say(format_step_line(name, k, of, raw, filt, angle, distance))
         self.set_status(state="running", phase=name, step=k, of=of, total=step.moved)
         self._publish_observation(obs, source)
+
+    def _stop_vetoes(self):
+        """How often the Bayesian stop's audit has kept the arm from declaring (0 for other modes)."""
+        vetoes = getattr(self.controller, "vetoes", None)
+        return 0 if vetoes is None else int(vetoes[0])
 
     def _posterior_radius(self):
         """The Bayesian posterior's 95 % radius (mm) now, NaN for a mode without a posterior."""
