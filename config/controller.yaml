@@ -182,11 +182,12 @@ bayes_planner:
   retreat_mm: [20.0, 40.0] # and the tip drawn back along the shaft, the wrist straight
   # Sources just under the start face beside the start are the ones found least: from a tip at
   # or below the face the wrist cannot turn the probe up at them, and down the shaft sees only a
-  # thin column under them. [30.0]: for such draws (no line from the tip can look at them) only,
-  # also candidates on the line from a point 30 mm above the start tip: oblique looks from above
-  # the face. Off: with it 0.71 of the sources at 70 mm against 0.68, but 3 false self-stops in
-  # 1408 Poisson runs against none (docs/results_poisson.md, "The fourteenth pass").
-  anchor_heights_mm: []
+  # thin column under them. For such draws (no line from the tip can look at them) only, also
+  # candidates on the line from a point this far above the start tip: oblique looks from above
+  # the face ([]: none). With them, at 70 mm 0.40 of the sources by 120 s against 0.37; they
+  # stayed off until the stop's audit (bayes.stop_audit_draws) caught the false declarations
+  # they led to (docs/results_poisson.md, "The fourteenth pass" and "The fifteenth pass").
+  anchor_heights_mm: [30.0]
   mi_bins: 128
   horizon_s: 2.0
   tip_speed_mm_s: 120.0
@@ -231,6 +232,15 @@ bayes:
   confirm_turn_deg: 30.0      # ... and again from a second view turned 30 deg about the estimate
   max_stare_cycles: 20        # held 2 s at one view without confirming: take the other view
   stop_max_surprise: 3.0      # ... each reading within 3 sd of what the posterior predicted
+  # ... and an audit of the cloud first (control/posterior_audit.py): 4096 fresh draws, half about
+  # the particles and half within 30 mm of the tip, weighted by the exact posterior, must also put
+  # stop_probability within stop_radius_mm of the tip; if not, the arm does not declare and the
+  # draws, resampled, become its cloud. Why: a cloud can collapse within a second onto a weak
+  # source just ahead of the tip while the readings come from a stronger one 6-8 mm aside, seen
+  # 50-80 deg off the axis, where no particle is left (docs/results_poisson.md, "The fifteenth
+  # pass"). One audit per declaration, 50-200 ms. 0: off.
+  stop_audit_draws: 4096
+  stop_audit_reach_mm: 30.0
   hold_tol_mm: 1.0
   # travel_look_draws > 0: on the way to a goal (more than travel_look_min_mm off), the axis turns
   # each cycle towards whichever of that many posterior draws a travel_look_s reading says most
