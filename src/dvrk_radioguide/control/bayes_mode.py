@@ -50,9 +50,9 @@ from ..robot import psm_model
 from .angle_module import AngleEstimate
 from .bayes_planner import BAYES_PLANNER_SCHEMA, ArmReach, BayesPlanner, _rotate_towards, across
 from .bayes_posterior import BAYES_POSTERIOR_SCHEMA, BayesPosterior
-from .posterior_audit import audit
 from .controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
 from .observation import ProbeHistory
+from .posterior_audit import audit
 from .safety import load_safety_config
 from .scanner import Scanner
 
