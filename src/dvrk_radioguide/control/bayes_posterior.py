@@ -575,19 +575,24 @@ class BayesPosterior:
         self.merge_into[idx] = -1
         self.beta[idx] = 1.0
 
-    def _resample(self, idx):
+    def _resample(self, idx, draws=None, rand=None):
         """Systematic resampling of arms idx, the particles then put in a random order (so that a
-        run of indices is a random subset, for ``_pay``); owes mh_steps moves per particle."""
+        run of indices is a random subset, for ``_pay``); owes mh_steps moves per particle.
+        ``draws``: (theta (k, M, 4), log weights (k, M), done, pend) to resample from instead of
+        the particles; ``rand(*shape)``: uniform draws (default the posterior's own stream)."""
         k, P = idx.shape[0], self.P
-        w = torch.softmax(self.lw[idx], -1)
+        rand = self._rand if rand is None else rand
+        theta, lw, done, pend = (self.theta[idx], self.lw[idx], self.ll_done[idx], self.ll_pend[idx]) \
+            if draws is None else draws
+        w = torch.nan_to_num(torch.softmax(lw, -1), nan=0.0)
         cdf = torch.cumsum(w, -1)
-        cdf = cdf / cdf[:, -1:]
-        pos = (self._rand(k, 1) + torch.arange(P, dtype=self.dtype, device=self.device)) / P
-        pick = torch.searchsorted(cdf, pos).clamp_max(P - 1)
-        pick = torch.gather(pick, 1, torch.argsort(self._rand(k, P), -1))
-        self.theta[idx] = torch.gather(self.theta[idx], 1, pick[..., None].expand(k, P, 4))
-        self.ll_done[idx] = torch.gather(self.ll_done[idx], 1, pick)
-        self.ll_pend[idx] = torch.gather(self.ll_pend[idx], 1, pick)
+        cdf = cdf / cdf[:, -1:].clamp_min(1e-300)
+        pos = (rand(k, 1) + torch.arange(P, dtype=self.dtype, device=self.device)) / P
+        pick = torch.searchsorted(cdf, pos).clamp_max(theta.shape[1] - 1)
+        pick = torch.gather(pick, 1, torch.argsort(rand(k, P), -1))
+        self.theta[idx] = torch.gather(theta, 1, pick[..., None].expand(k, P, 4))
+        self.ll_done[idx] = torch.gather(done, 1, pick)
+        self.ll_pend[idx] = torch.gather(pend, 1, pick)
         self.lw[idx] = 0.0
         self.owed[idx] = self.owed[idx] + P * int(self.cfg["mh_steps"])
         self.moves[idx] += 1
@@ -596,21 +601,8 @@ class BayesPosterior:
         """The particles of arms idx become P of the weighted draws theta (k, M, 4) (log weights
         lw (k, M) against this posterior, their history log-likelihoods done and pend), by
         systematic resampling from ``generator``; the moves a resampling owes follow."""
-        k, P = idx.shape[0], self.P
-        w = torch.nan_to_num(torch.softmax(lw, -1), nan=0.0)
-        cdf = torch.cumsum(w, -1)
-        cdf = cdf / cdf[:, -1:].clamp_min(1e-300)
-        u = torch.rand(k, 1, generator=generator, dtype=self.dtype, device=self.device)
-        pick = torch.searchsorted(cdf, (u + torch.arange(P, dtype=self.dtype, device=self.device)) / P)
-        pick = pick.clamp_max(theta.shape[1] - 1)
-        pick = torch.gather(pick, 1, torch.argsort(torch.rand(k, P, generator=generator, dtype=self.dtype,
-                                                              device=self.device), -1))
-        self.theta[idx] = torch.gather(theta, 1, pick[..., None].expand(k, P, 4))
-        self.ll_done[idx] = torch.gather(done, 1, pick)
-        self.ll_pend[idx] = torch.gather(pend, 1, pick)
-        self.lw[idx] = 0.0
-        self.owed[idx] = self.owed[idx] + P * int(self.cfg["mh_steps"])
-        self.moves[idx] += 1
+        rand = lambda *shape: torch.rand(shape, generator=generator, dtype=self.dtype, device=self.device)  # noqa
+        self._resample(idx, (theta, lw, done, pend), rand)
 
     def _pay(self, idx):
         """MH moves owed by arms idx, at most ``mh_budget`` particle x entry evaluations each.

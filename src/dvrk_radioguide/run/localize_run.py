@@ -480,8 +480,9 @@ class LocalizeRun:
             decision = self.controller.act(obs)
             self.decision_ms.append(1e3 * (time.perf_counter() - wall0))
             self.decision_times.append(t_dec)
-            if self._stop_vetoes() > vetoes:
-                vetoes = self._stop_vetoes()
+            seen = self._stop_vetoes()
+            if seen > vetoes:
+                vetoes = seen
                 self.say("[localize] step %d: the stop was not declared: the audit of the posterior (importance "
                          "draws about the tip) puts the source elsewhere; searching on" % (self.moved + 1))
             if bool(self.controller.refused[0]):
