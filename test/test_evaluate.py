@@ -1,6 +1,7 @@
 """Episode set-up (targets, seeds, noise settings) and the evaluation harness, end to end."""
 import copy
 import json
+import math
 import os
 import subprocess
 import sys
@@ -17,7 +18,8 @@ from dvrk_radioguide.sim import episodes
 from dvrk_radioguide.control.controller import PHASE_DONE, PHASE_POLICY, PHASE_SCAN, Controller, Decision
 from dvrk_radioguide.control.modes import controller_config
 from dvrk_radioguide.sim.evaluation import (END_CAP, END_DONE, END_FAULT, EvaluationError, build_parser,
-                                        controller_config_for, run_episodes, score, wilson_interval)
+                                        controller_config_for, difference_interval, mcnemar_exact_p, run_episodes,
+                                        score, wilson_interval)
 from dvrk_radioguide.robot.kinematics import PsmKinematics
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
@@ -172,6 +174,22 @@ def test_wilson_interval_matches_the_textbook_values():
     assert (low, high) == pytest.approx((0.4902, 0.9433), abs=1e-4)
     assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
     assert wilson_interval(0, 20)[1] == pytest.approx(0.1611, abs=1e-4)
+
+
+def test_the_difference_interval_and_mcnemar_match_the_textbook_values():
+    # Newcombe (1998), Table II, method 10: 56/70 - 48/80 and 9/10 - 3/10
+    assert difference_interval(56, 70, 48, 80) == pytest.approx((0.0524, 0.3339), abs=1e-4)
+    assert difference_interval(9, 10, 3, 10) == pytest.approx((0.1705, 0.8090), abs=1e-4)
+    # 8 of 8 against 7 of 8 is no evidence of a difference, though 1.0 is outside 7 of 8's interval
+    low, high = difference_interval(8, 8, 7, 8)
+    assert low < 0.0 < high and wilson_interval(7, 8)[1] < 1.0
+    assert difference_interval(7, 8, 8, 8) == pytest.approx((-high, -low))
+    assert all(math.isnan(v) for v in difference_interval(1, 0, 1, 2))
+    # exact McNemar: 0 against 5 discordant pairs is 2 / 2^5; none discordant, no evidence
+    assert mcnemar_exact_p(0, 5) == pytest.approx(0.0625)
+    assert mcnemar_exact_p(5, 0) == mcnemar_exact_p(0, 5)
+    assert mcnemar_exact_p(1, 6) == pytest.approx(2 * 8 / 128.0)
+    assert mcnemar_exact_p(0, 0) == 1.0 and mcnemar_exact_p(3, 3) == 1.0
 
 
 def test_an_arm_that_goes_to_the_source_succeeds_and_self_stops():

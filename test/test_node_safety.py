@@ -344,6 +344,18 @@ def test_ros_evaluate_passes_node_parameters_as_given():
         _node_params(["stream_min_spacing"])
 
 
+def test_ros_evaluate_judges_agreement_by_the_difference_of_the_two_runs():
+    from dvrk_radioguide.ros.ros_evaluate import agreement_lines
+
+    # 8 of 8 through ROS against 7 of 8 batched: the interval of the difference holds 0
+    first, second = agreement_lines([True] * 8, [True] * 7 + [False])
+    assert "8 of 8" in first and "7 of 8" in first and "they agree" in first
+    assert "1 by ROS, 0 batched" in second and "p = 1.000" in second
+    # 10 of 10 against 2 of 10 is a difference
+    first, second = agreement_lines([True] * 10, [True] * 2 + [False] * 8)
+    assert "they DIFFER" in first and "8 by ROS, 0 batched" in second and "p = 0.008" in second
+
+
 def test_ros_evaluate_scores_a_budgeted_mode_by_probe_time():
     from dvrk_radioguide.ros.ros_evaluate import _node_run_params, _results
     from dvrk_radioguide.sim.evaluation import score

@@ -9,7 +9,9 @@ loaded the machine; the probe's noise of episode i seeded with seed + i), or wit
 topic like
 ``evaluation.run_episodes`` scores a simulated episode, and printed with
 ``evaluation.format_table``. Unless ``--no-batched``, the batched evaluation of the same mode,
-targets and seed is run too and printed beside, with the per-episode agreement.
+targets and seed is run too and printed beside, with the per-episode agreement and whether the two
+differ (``agreement_lines``): the difference of the success rates with Newcombe's interval, and
+the exact McNemar test on the episodes only one run found.
 
 Scored as ``evaluation.run_episodes`` cuts an episode (``evaluation.step_caps_for``): the paper's
 modes by their phase step caps, a mode judged by probe time (``bayes``, ``hybrid_bayes``) by its
@@ -30,8 +32,8 @@ import rosgraph
 import rospy
 
 from ..sim import episodes
-from ..sim.evaluation import (TIME_BUDGET_MODES, EpisodeResults, evaluate, format_anytime_table, format_table,
-                              score, step_caps_for)
+from ..sim.evaluation import (TIME_BUDGET_MODES, EpisodeResults, difference_interval, evaluate,
+                              format_anytime_table, format_table, mcnemar_exact_p, score, step_caps_for)
 from . import lockstep
 from .stack_episodes import StackEpisodes
 
@@ -107,6 +109,24 @@ def _node_run_params(args, max_steps):
 def _tail(results, first):
     """``results`` without its first ``first`` episodes (the per-episode arrays only)."""
     return results._replace(**{k: v[first:] for k, v in results._asdict().items() if isinstance(v, np.ndarray)})
+
+
+def agreement_lines(ros_success, batched_success):
+    """What the two runs' successes say about a difference between the ROS stack and the batched
+    simulator: the difference of the rates with its 95 % interval (Newcombe's, which allows for
+    both samples' noise), and the exact McNemar test on the episodes whose outcomes differ (the
+    targets are the same; the probe noise is another stream). They agree when the interval holds 0.
+    """
+    ros, bat = np.asarray(ros_success, dtype=bool), np.asarray(batched_success, dtype=bool)
+    n = len(ros)
+    lo, hi = difference_interval(int(ros.sum()), n, int(bat.sum()), n)
+    only_ros, only_bat = int((ros & ~bat).sum()), int((bat & ~ros).sum())
+    agree = lo <= 0.0 <= hi
+    return ["Success ROS %d of %d, batched %d of %d: difference %+.3f, 95%% interval [%+.3f, %+.3f] (Newcombe): %s"
+            % (int(ros.sum()), n, int(bat.sum()), n, (ros.sum() - bat.sum()) / float(max(n, 1)), lo, hi,
+               "they agree" if agree else "they DIFFER"),
+            "Episodes found by one run only: %d by ROS, %d batched; exact McNemar p = %.3f"
+            % (only_ros, only_bat, mcnemar_exact_p(only_ros, only_bat))]
 
 
 def main(argv=None, print_fn=print):
@@ -194,10 +214,7 @@ def main(argv=None, print_fn=print):
              "Wall time %.0f s for %d ROS episodes." % (time.time() - t0, len(scores))]
     if agreement is not None:
         lines.append("Per-episode agreement of success (ROS vs batched, same targets): %.3f" % agreement)
-        lo, hi = rows[1]["ci_low"], rows[1]["ci_high"]
-        inside = lo <= rows[0]["success_rate"] <= hi
-        lines.append("ROS success rate %.3f is %s the batched 95%% CI [%.3f, %.3f]"
-                     % (rows[0]["success_rate"], "within" if inside else "OUTSIDE", lo, hi))
+        lines.extend(agreement_lines(res.success, bres_success))
     for line in lines:
         print_fn(line)
     with open(os.path.join(args.out, "results.md"), "w") as f:
@@ -205,6 +222,11 @@ def main(argv=None, print_fn=print):
     with open(os.path.join(args.out, "episodes.json"), "w") as f:
         json.dump([{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in s.items()}
                    for s in scores], f, indent=1)
+    if not args.no_batched:
+        with open(os.path.join(args.out, "episodes_batched.json"), "w") as f:
+            json.dump([{"success": bool(bres.success[i]), "hit_steps": int(bres.hit_steps[i]),
+                        "declared": bool(bres.declared[i]), "min_distance_mm": float(bres.min_distance_mm[i])}
+                       for i in range(len(bres.success))], f, indent=1)
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump([{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()}
                    for r in rows], f, indent=1)

@@ -97,6 +97,31 @@ def wilson_interval(successes, n, z=Z_95):
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def difference_interval(s1, n1, s2, n2, z=Z_95):
+    """95 % interval (low, high) of the difference p1 - p2 of two independent binomial
+    proportions: Newcombe's hybrid score interval (1998, method 10), built from each rate's Wilson
+    interval. Unlike asking whether one rate lies in the other's interval, it allows for both
+    samples' noise (8 of 8 against 7 of 8 is no evidence of a difference, yet 1.0 lies outside
+    the Wilson interval of 7 of 8). (nan, nan) when either n is 0."""
+    if n1 <= 0 or n2 <= 0:
+        return float("nan"), float("nan")
+    p1, p2 = s1 / float(n1), s2 / float(n2)
+    l1, u1 = wilson_interval(s1, n1, z)
+    l2, u2 = wilson_interval(s2, n2, z)
+    d = p1 - p2
+    return d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2), d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
+
+
+def mcnemar_exact_p(only_first, only_second):
+    """Two-sided exact McNemar p-value for paired outcomes: of the pairs whose outcomes differ,
+    ``only_first`` succeeded in the first sample only and ``only_second`` in the second only; under
+    no difference each discordant pair goes either way with probability 1/2."""
+    n, k = int(only_first) + int(only_second), min(int(only_first), int(only_second))
+    if n == 0:
+        return 1.0
+    return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n)
+
+
 def controller_config_for(mode, prior_sigma_mm=None):
     """The controller config of an evaluation: config/controller.yaml (None), or for a mode of
     ``TIME_BUDGET_MODES`` with its position prior one Gaussian of sd ``prior_sigma_mm`` (the cell's
