@@ -177,7 +177,7 @@ def test_wilson_interval_matches_the_textbook_values():
 
 
 def test_the_difference_interval_and_mcnemar_match_the_textbook_values():
-    # Newcombe (1998), Table II, method 10: 56/70 - 48/80 and 9/10 - 3/10
+    # Newcombe (1998), method 10, on two of its worked examples: 56/70 - 48/80 and 9/10 - 3/10
     assert difference_interval(56, 70, 48, 80) == pytest.approx((0.0524, 0.3339), abs=1e-4)
     assert difference_interval(9, 10, 3, 10) == pytest.approx((0.1705, 0.8090), abs=1e-4)
     # 8 of 8 against 7 of 8 is no evidence of a difference, though 1.0 is outside 7 of 8's interval
