@@ -229,10 +229,11 @@ def cmd_summary(args):
 
     Passes when the node declared the source localised, or when its run ended normally
     ('not_localized': its controller finished or its budget ran out; not 'aborted') with the probe
-    tip within the paper's success radius: the readings
-    crossed the network and moved the arm to the source. This test runs the node on the wall
-    clock; on a machine whose cores are all taken by other work its decision period stretches
-    (p99 200 ms was seen) and the scan, at the source, can end without its declaration."""
+    tip within the paper's success radius (config/episodes.yaml's ``radius_mm``, kept here as a
+    number so that this tool needs nothing beyond the standard library): the readings crossed the
+    network and moved the arm to the source. This test runs the node on the wall clock; on a
+    machine whose cores are all taken by other work its decision period stretches (p99 200 ms
+    was seen) and the scan, at the source, can end without its declaration."""
     with open(args.summary) as f:
         summary = json.load(f)
 
