@@ -37,7 +37,10 @@ def _folder(path, targets_m, hits_s, cell=None, runs=None):
     (hits in s; None: not found)."""
     cell = dict(CELL if cell is None else cell)
     os.makedirs(str(path))
-    row = dict(cell, runs=len(targets_m) if runs is None else runs, successes=sum(h is not None for h in hits_s))
+    n = len(targets_m) if runs is None else runs
+    row = dict(cell, runs=n, successes=sum(h is not None for h in hits_s),
+               success_by_s={"%g" % t: sum(h is not None and h <= t for h in hits_s) / float(n)
+                             for t in (30.0, 60.0, 120.0, 300.0)})
     with open(os.path.join(str(path), "results.json"), "w") as stream:
         json.dump([row], stream)
     with open(os.path.join(str(path), "episodes_%s_sigma%g.csv" % (cell["mode"], cell["sigma_mm"])), "w") as stream:
@@ -119,6 +122,13 @@ def test_folders_of_other_cells_or_without_results_are_refused(tmp_path, capsys)
     short = _folder(tmp_path / "c", x, [10.0], runs=2)
     with pytest.raises(wf.WhereFoundError, match="CSV has 1 runs, results.json 2"):
         wf.where_found([short], setup=SETUP)
+    tampered = _folder(tmp_path / "d", x, [10.0])
+    path = os.path.join(tampered, "results.json")
+    rows = json.load(open(path))
+    rows[0]["success_by_s"]["30"] = 0.0
+    json.dump(rows, open(path, "w"))
+    with pytest.raises(wf.WhereFoundError, match="finds 1 by 30 s, results.json 0"):
+        wf.where_found([tampered], setup=SETUP)
     with pytest.raises(wf.WhereFoundError, match="past the cell's time budget"):
         wf.where_found([a], by_s=400.0, setup=SETUP)
     empty = tmp_path / "empty"

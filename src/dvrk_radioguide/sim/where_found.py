@@ -81,9 +81,17 @@ def load_cell(dirs):
                 targets.append([float(rec["target_x"]), float(rec["target_y"]), float(rec["target_z"])])
                 steps = int(rec["hit_phase1"]) + int(rec["hit_phase2"])
                 hits.append(steps * CONTROL_PERIOD_S if rec["success"] == "1" else math.inf)
-        if len(targets) - n_before != int(row["runs"]):
-            raise WhereFoundError("%s: the episodes CSV has %d runs, results.json %d"
-                                  % (d, len(targets) - n_before, row["runs"]))
+        runs = len(targets) - n_before
+        if runs != int(row["runs"]):
+            raise WhereFoundError("%s: the episodes CSV has %d runs, results.json %d" % (d, runs, row["runs"]))
+        # the hit times read here must give the folder's own anytime figures, or the split would
+        # not describe what was scored
+        mine = np.asarray(hits[n_before:], dtype=float)
+        for limit, share in sorted((row.get("success_by_s") or {}).items(), key=lambda kv: float(kv[0])):
+            found = int((mine <= float(limit) + 1e-9).sum())
+            if found != int(round(share * runs)):
+                raise WhereFoundError("%s: the episodes CSV finds %d by %s s, results.json %d"
+                                      % (d, found, limit, int(round(share * runs))))
     return cell, np.asarray(targets, dtype=float), np.asarray(hits, dtype=float)
 
 
