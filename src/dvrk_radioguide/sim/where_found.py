@@ -27,7 +27,7 @@ import sys
 import numpy as np
 
 from . import episodes as episodes_mod
-from .evaluation import wilson_interval
+from .evaluation import anytime_of_hits, wilson_interval
 from .simulator import CONTROL_PERIOD_S
 
 #: bin edges per coordinate (the last bin is open)
@@ -86,12 +86,13 @@ def load_cell(dirs):
             raise WhereFoundError("%s: the episodes CSV has %d runs, results.json %d" % (d, runs, row["runs"]))
         # the hit times read here must give the folder's own anytime figures, or the split would
         # not describe what was scored
-        mine = np.asarray(hits[n_before:], dtype=float)
-        for limit, share in sorted((row.get("success_by_s") or {}).items(), key=lambda kv: float(kv[0])):
-            found = int((mine <= float(limit) + 1e-9).sum())
-            if found != int(round(share * runs)):
+        scored = row.get("success_by_s") or {}
+        mine = anytime_of_hits(hits[n_before:], sorted(float(t) for t in scored))["success_by_s"]
+        for limit in sorted(scored, key=float):
+            found, expected = int(round(mine["%g" % float(limit)] * runs)), int(round(scored[limit] * runs))
+            if found != expected:
                 raise WhereFoundError("%s: the episodes CSV finds %d by %s s, results.json %d"
-                                      % (d, found, limit, int(round(share * runs))))
+                                      % (d, found, limit, expected))
     return cell, np.asarray(targets, dtype=float), np.asarray(hits, dtype=float)
 
 
